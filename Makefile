@@ -1,0 +1,31 @@
+# The two commands of the README: `make test` and `make demo`. Both build .venv on first use.
+PY      ?= python3
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+DEVICE  ?= cpu
+
+.PHONY: test demo profile venv clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+	# torch first, pinned, so nothing below pulls a multi-GB CUDA build
+	$(VPY) -m pip install -q torch==2.13.0
+	$(VPY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(VPY) -m pytest -q
+
+# Main job so far: the kernel profiler on the CPU (smaller sweep; `make profile` runs the full one)
+demo: $(STAMP)
+	$(VPY) -m tow3d_warp.cli profile --device $(DEVICE) --quick --json usd_out/profile_demo.json
+
+profile: $(STAMP)
+	$(VPY) -m tow3d_warp.cli profile --device $(DEVICE) --json usd_out/profile_$(DEVICE).json
+
+clean:
+	rm -rf $(VENV) .warp_cache
