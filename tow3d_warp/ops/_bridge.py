@@ -3,13 +3,13 @@
 A :class:`TapeProgram` owns a ``wp.Tape``. Its ``forward`` wraps the torch inputs as Warp arrays (zero copy),
 launches kernels under the tape (automatic adjoints) or records a hand-written adjoint with
 ``tape.record_func``, and returns torch views of its outputs. :class:`TapeFunction` hands the program to torch
-autograd: torch's incoming gradients are copied into the output grad buffers, ``tape.backward()`` runs every
-adjoint, and the input gradients are cloned before ``tape.zero()`` so they survive repeated backward calls
-(gradcheck, ``retain_graph``).
+autograd: at backward time every participating array gets a fresh gradient buffer (torch's incoming gradients
+are copied into the outputs' buffers) and ``tape.backward()`` runs every adjoint, so repeated backward calls
+(gradcheck, ``retain_graph``) need no ``tape.zero()``.
 
-Pitfalls avoided (see shared/notes/warp.md): inputs are wrapped *detached* with grad buffers this module
-allocates (never ``x.grad``), outputs get their own grad buffers (so torch's gradient tensor is never adopted
-and zeroed), and the tape is kept for as long as autograd holds the program.
+Pitfalls avoided (see shared/notes/warp.md): inputs are wrapped *detached* and their gradient buffers are this
+module's (never ``x.grad``); torch's incoming gradient tensor is copied, never adopted by Warp; the tape lives
+as long as autograd holds the program; nothing is recorded when no input requires grad.
 """
 
 from __future__ import annotations
@@ -48,11 +48,19 @@ def check_tensor(
         want = "(" + ", ".join(str(s) if s is not None else "*" for s in shape) + ")"
         if t.dim() != len(shape) or any(isinstance(s, int) and t.shape[i] != s for i, s in enumerate(shape)):
             raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
-    if finite and t.dtype.is_floating_point and t.numel() and not bool(torch.isfinite(t).all()):
+    if finite and t.dtype.is_floating_point and t.numel() and not _all_finite(t):
         raise ValueError(f"{name} contains NaN or Inf values")
     if t.device.type not in ("cpu", "cuda"):
         raise ValueError(f"{name} is on device {t.device}; the Warp kernels run on cpu or cuda")
     return t
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    """Exact, with a fast path: a finite sum (one reduction, no mask tensor) means every entry is finite."""
+    with torch.no_grad():
+        if bool(torch.isfinite(t.sum())):
+            return True
+        return bool(torch.isfinite(t).all())
 
 
 def check_same_device(**tensors: torch.Tensor) -> torch.device:
@@ -116,40 +124,63 @@ def on_device(device: torch.device):
 class TapeProgram:
     """One forward evaluation of an op, with the tape that differentiates it.
 
-    Subclasses implement :meth:`run`, which calls :meth:`input` / :meth:`output` and launches kernels inside
-    ``with self.tape:`` (or records hand-written adjoints with ``self.tape.record_func``).
+    Subclasses implement :meth:`run`, which wraps each tensor argument once, in order, with :meth:`input`,
+    allocates results with :meth:`output` (and intermediates with :meth:`scratch`), and launches kernels inside
+    ``with self.recording():`` (automatic adjoints) or records hand-written adjoints with :meth:`record_adjoint`.
+
+    Gradient buffers are allocated only when backward runs, fresh each time (so repeated backward calls need no
+    ``tape.zero()``), and nothing is recorded when no input requires grad.
     """
 
     def __init__(self):
         self.tape = wp.Tape()
-        self._inputs: list[tuple[torch.Tensor | None]] = []  # grad buffer per tensor input (None: no grad)
-        self._outputs: list[torch.Tensor | None] = []  # grad buffer per differentiable output
+        self.grad_enabled = True
+        self._inputs: list[tuple[wp.array, torch.Tensor] | None] = []  # per tensor argument
+        self._outputs: list[tuple[wp.array, torch.Tensor] | None] = []  # per returned tensor
+        self._scratch: list[tuple[wp.array, torch.Tensor]] = []
 
     # wrapping ---------------------------------------------------------------------------------------------------
-    def input(self, t: torch.Tensor, dtype, grad: bool) -> wp.array:
-        """Wrap a torch input (detached, zero copy). With ``grad`` a grad buffer is allocated and returned later."""
+    def input(self, t: torch.Tensor | None, dtype, grad: bool) -> wp.array | None:
+        """Wrap a torch input (detached, zero copy); ``grad`` asks for its gradient."""
+        if t is None:
+            self._inputs.append(None)
+            return None
         t = t.detach()
         if not t.is_contiguous():
             t = t.contiguous()
-        g = torch.zeros_like(t) if grad else None
-        self._inputs.append(g)
-        if g is None:
-            return wp.from_torch(t, dtype=dtype, requires_grad=False)
-        return wp.from_torch(t, dtype=dtype, grad=wp.from_torch(g, dtype=dtype))
+        a = wp.from_torch(t, dtype=dtype, requires_grad=False)
+        self._inputs.append((a, t) if grad and self.grad_enabled else None)
+        return a
 
-    def output(self, shape, dtype, torch_dtype: torch.dtype, device: torch.device, grad: bool):
-        """Allocate an output; returns (warp array, torch view). Differentiable outputs get their own grad."""
-        t = torch.zeros(shape, dtype=torch_dtype, device=device)
-        if not grad:
-            self._outputs.append(None)
-            return wp.from_torch(t, dtype=dtype, requires_grad=False), t
-        g = torch.zeros_like(t)
-        self._outputs.append(g)
-        return wp.from_torch(t, dtype=dtype, grad=wp.from_torch(g, dtype=dtype)), t
+    def output(self, shape, dtype, torch_dtype: torch.dtype, device: torch.device, grad: bool, zero: bool = True):
+        """Allocate a result; returns (warp array, torch view). ``zero=False`` when the kernel writes every entry."""
+        t = (torch.zeros if zero else torch.empty)(shape, dtype=torch_dtype, device=device)
+        a = wp.from_torch(t, dtype=dtype, requires_grad=False)
+        self._outputs.append((a, t) if grad and self.grad_enabled else None)
+        return a, t
 
-    def record_adjoint(self, fn, *arrays: wp.array) -> None:
-        """Record a hand-written adjoint on the tape; arrays without a grad buffer are simply not tracked."""
-        self.tape.record_func(backward=fn, arrays=[a for a in arrays if a is not None and a.grad is not None])
+    def scratch(self, shape, dtype, torch_dtype: torch.dtype, device: torch.device, zero: bool = True):
+        """An intermediate between two recorded launches; it gets a gradient buffer in backward."""
+        t = (torch.zeros if zero else torch.empty)(shape, dtype=torch_dtype, device=device)
+        a = wp.from_torch(t, dtype=dtype, requires_grad=False)
+        if self.grad_enabled:
+            self._scratch.append((a, t))
+        return a
+
+    @contextmanager
+    def recording(self):
+        """Record the launches inside on the tape (a no-op when no gradient is wanted)."""
+        if self.grad_enabled:
+            with self.tape:
+                yield
+        else:
+            yield
+
+    def record_adjoint(self, fn, *arrays) -> None:
+        """Record a hand-written adjoint; it reads, at backward time, the ``.grad`` buffers of the arrays it closes
+        over (``arrays`` may name them for the reader; buffers are managed by this class either way)."""
+        if self.grad_enabled:
+            self.tape.record_func(backward=fn, arrays=[])
 
     # autograd ---------------------------------------------------------------------------------------------------
     def run(self, *tensors):  # pragma: no cover - abstract
@@ -158,18 +189,28 @@ class TapeProgram:
     def backward(self, grads: Sequence[torch.Tensor | None], device: torch.device) -> list[torch.Tensor | None]:
         with on_device(device):
             any_grad = False
-            for buf, g in zip(self._outputs, grads):
-                if buf is not None and g is not None:
-                    buf.copy_(g)
-                    any_grad = True
+            for slot, g in zip(self._outputs, grads):
+                if slot is None:
+                    continue
+                a, t = slot
+                # a private copy: Warp must never write into torch's incoming gradient
+                buf = torch.zeros_like(t) if g is None else g.to(t.dtype).contiguous().clone()
+                any_grad = any_grad or g is not None
+                a.grad = wp.from_torch(buf, dtype=a.dtype)
+            in_grads: list[torch.Tensor | None] = []
+            for slot in self._inputs:
+                if slot is None:
+                    in_grads.append(None)
+                    continue
+                a, t = slot
+                g = torch.zeros_like(t)
+                a.grad = wp.from_torch(g, dtype=a.dtype)
+                in_grads.append(g)
+            for a, t in self._scratch:
+                a.grad = wp.from_torch(torch.zeros_like(t), dtype=a.dtype)
             if any_grad:
                 self.tape.backward()
-            out = [None if g is None else g.clone() for g in self._inputs]
-            self.tape.zero()
-            for buf in self._outputs:
-                if buf is not None:
-                    buf.zero_()
-        return out
+        return in_grads
 
 
 class TapeFunction(torch.autograd.Function):
@@ -177,11 +218,12 @@ class TapeFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, program: TapeProgram, device: torch.device, *tensors):
+        program.grad_enabled = any(isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
         with on_device(device):
             outputs = program.run(*tensors)
         ctx.program = program
         ctx.device = device
-        nondiff = [o for o, buf in zip(outputs, program._outputs) if buf is None]
+        nondiff = [o for o, slot in zip(outputs, program._outputs) if slot is None]
         if nondiff:
             ctx.mark_non_differentiable(*nondiff)
         return tuple(outputs)

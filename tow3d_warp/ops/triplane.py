@@ -24,7 +24,7 @@ class _TriplaneProgram(TapeProgram):
         wplanes = self.input(planes, s, want_planes)
         wpoints = self.input(points, v3, want_points)
         n, c = points.shape[0], planes.shape[3]
-        wout, out = self.output((n, c), s, dtype, planes.device, grad=True)
+        wout, out = self.output((n, c), s, dtype, planes.device, grad=True, zero=False)
         per_channel = planes.device.type == "cuda"
         K.launch_forward(wplanes, wpoints, self.align, wout, per_channel)
 
@@ -39,7 +39,7 @@ class _TriplaneProgram(TapeProgram):
                 per_channel,
             )
 
-        self.record_adjoint(adjoint, wplanes, wpoints, wout)
+        self.record_adjoint(adjoint)
         return (out,)
 
 
