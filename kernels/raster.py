@@ -311,6 +311,40 @@ def antialias_blend(
             wp.atomic_add(delta, b, iy, ix, c, (half - t) * (image[b, oy, ox, c] - image[b, iy, ix, c]))
 
 
+@wp.kernel
+def raycast_face_id(
+    mesh: wp.uint64,
+    inv_mvp: wp.array(dtype=wp.mat44f),
+    # outputs
+    face_id: wp.array3d(dtype=wp.int32),
+):
+    """Visibility by ray casting (cross-check of the z-buffer): the ray through each pixel centre, from the near
+    to the far plane, against a ``wp.Mesh`` BVH."""
+    b, y, x = wp.tid()
+    height = face_id.shape[1]
+    width = face_id.shape[2]
+    nx = (float(x) + 0.5) / float(width) * 2.0 - 1.0
+    ny = (float(y) + 0.5) / float(height) * 2.0 - 1.0
+    m = inv_mvp[b]
+    a = m * wp.vec4f(nx, ny, -1.0, 1.0)
+    c = m * wp.vec4f(nx, ny, 1.0, 1.0)
+    origin = wp.vec3f(a[0] / a[3], a[1] / a[3], a[2] / a[3])
+    end = wp.vec3f(c[0] / c[3], c[1] / c[3], c[2] / c[3])
+    d = end - origin
+    length = wp.length(d)
+    q = wp.mesh_query_ray(mesh, origin, d / length, length)
+    if q.result:
+        face_id[b, y, x] = q.face
+    else:
+        face_id[b, y, x] = -1
+
+
+def launch_raycast(points: wp.array, indices: wp.array, inv_mvp: wp.array, face_id: wp.array) -> None:
+    """Fill ``face_id`` by ray casting; ``points`` vec3f (V,), ``indices`` int32 (3 F,)."""
+    mesh = wp.Mesh(points=points, indices=indices)
+    wp.launch(raycast_face_id, dim=face_id.shape, inputs=[mesh.id, inv_mvp], outputs=[face_id])
+
+
 def _overloads():
     for s, v3, v4, m44 in ((wp.float32, wp.vec3f, wp.vec4f, wp.mat44f), (wp.float64, wp.vec3d, wp.vec4d, wp.mat44d)):
         scr = wp.array2d(dtype=v4)

@@ -1,12 +1,13 @@
 """Bilinear tri-plane sampling with zero padding (GET3D convention), forward and hand-written adjoints.
 
-Planes are channel-last ``(3, R, R, C)``: plane 0 is sampled at (x, y), plane 1 at (y, z), plane 2 at (x, z);
-the first coordinate of each pair indexes width (the last spatial axis), the second height. The three samples
-are summed. Kernels are generic over float32 / float64.
+Planes are channel-last ``(3, R, R, C)`` and passed flattened (one contiguous 1-D array): plane 0 is sampled at
+(x, y), plane 1 at (y, z), plane 2 at (x, z); the first coordinate of each pair indexes width (the last spatial
+axis), the second height. The three samples are summed. Kernels are generic over float32 / float64.
 
-Thread mappings: ``*_point`` kernels run one thread per point and loop over channels (best on the
-single-threaded CPU backend); ``*_pc`` kernels run one thread per (point, channel) so that neighbouring threads
-touch neighbouring channels (coalesced on CUDA).
+Each point's 12 bilinear weights and texel offsets are computed once (taps outside a plane get weight 0 and a
+valid offset, so zero padding costs no branch in the channel loop). Thread mappings: ``*_point`` kernels run one
+thread per point and loop over channels (best on the single-threaded CPU backend); ``*_pc`` kernels run one thread
+per (point, channel), so neighbouring threads touch neighbouring channels (coalesced on CUDA).
 """
 
 from __future__ import annotations
@@ -28,230 +29,248 @@ def _pixel(u: Any, size: int, align: int):
 
 
 @wp.func
-def _tap(planes: wp.array4d(dtype=Any), e: int, y: int, x: int, c: int, size: int):
-    """planes[e, y, x, c] or zero outside the plane."""
-    if x < 0 or x >= size or y < 0 or y >= size:
-        return type(planes[0, 0, 0, 0])(0.0)
-    return planes[e, y, x, c]
+def _corners(u: Any, v: Any, size: int, nch: int, base: int, align: int):
+    """Bilinear weights (w00, w01, w10, w11), flat offsets of the four texels around (u, v) in the plane starting at
+    ``base``, and the fractional parts and pixel-coordinate derivatives (for the point gradient)."""
+    fx, dx = _pixel(u, size, align)
+    fy, dy = _pixel(v, size, align)
+    x0f = wp.floor(fx)
+    y0f = wp.floor(fy)
+    x0 = int(x0f)
+    y0 = int(y0f)
+    one = type(u)(1.0)
+    zero = type(u)(0.0)
+    wx1 = fx - x0f
+    wy1 = fy - y0f
+    wx0 = one - wx1
+    wy0 = one - wy1
+    w00 = wy0 * wx0
+    w01 = wy0 * wx1
+    w10 = wy1 * wx0
+    w11 = wy1 * wx1
+    x1 = x0 + 1
+    y1 = y0 + 1
+    vx0 = x0 >= 0 and x0 < size
+    vx1 = x1 >= 0 and x1 < size
+    vy0 = y0 >= 0 and y0 < size
+    vy1 = y1 >= 0 and y1 < size
+    o = wp.vec4i(base, base, base, base)
+    if vy0 and vx0:
+        o[0] = base + (y0 * size + x0) * nch
+    else:
+        w00 = zero
+    if vy0 and vx1:
+        o[1] = base + (y0 * size + x1) * nch
+    else:
+        w01 = zero
+    if vy1 and vx0:
+        o[2] = base + (y1 * size + x0) * nch
+    else:
+        w10 = zero
+    if vy1 and vx1:
+        o[3] = base + (y1 * size + x1) * nch
+    else:
+        w11 = zero
+    return wp.vector(w00, w01, w10, w11), o, wx1, wy1, dx, dy
 
 
 @wp.func
-def _plane_uv(p: Any, e: int):
-    """(width, height) coordinates and their axes for plane e."""
-    if e == 0:
-        return p[0], p[1], 0, 1
-    if e == 1:
-        return p[1], p[2], 1, 2
-    return p[0], p[2], 0, 2
+def _bilerp(flat: wp.array(dtype=Any), w: Any, o: wp.vec4i, c: int):
+    return w[0] * flat[o[0] + c] + w[1] * flat[o[1] + c] + w[2] * flat[o[2] + c] + w[3] * flat[o[3] + c]
 
 
 @wp.kernel
 def triplane_forward_point(
-    planes: wp.array4d(dtype=Any),
+    flat: wp.array(dtype=Any),
     points: wp.array(dtype=Any),
+    size: int,
+    nch: int,
     align: int,
     # outputs
     out: wp.array2d(dtype=Any),
 ):
     i = wp.tid()
-    size = planes.shape[1]
-    nch = planes.shape[3]
     p = points[i]
-    one = type(p[0])(1.0)
+    plane = size * size * nch
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
     for c in range(nch):
-        out[i, c] = type(p[0])(0.0)
-    for e in range(3):
-        u, v, au, av = _plane_uv(p, e)
-        fx, dx = _pixel(u, size, align)
-        fy, dy = _pixel(v, size, align)
-        x0f = wp.floor(fx)
-        y0f = wp.floor(fy)
-        x0 = int(x0f)
-        y0 = int(y0f)
-        wx1 = fx - x0f
-        wy1 = fy - y0f
-        wx0 = one - wx1
-        wy0 = one - wy1
-        for c in range(nch):
-            val = (
-                wy0 * (wx0 * _tap(planes, e, y0, x0, c, size) + wx1 * _tap(planes, e, y0, x0 + 1, c, size))
-                + wy1 * (wx0 * _tap(planes, e, y0 + 1, x0, c, size) + wx1 * _tap(planes, e, y0 + 1, x0 + 1, c, size))
-            )
-            out[i, c] = out[i, c] + val
+        out[i, c] = _bilerp(flat, w0, o0, c) + _bilerp(flat, w1, o1, c) + _bilerp(flat, w2, o2, c)
 
 
 @wp.kernel
 def triplane_forward_pc(
-    planes: wp.array4d(dtype=Any),
+    flat: wp.array(dtype=Any),
     points: wp.array(dtype=Any),
+    size: int,
+    nch: int,
     align: int,
     # outputs
     out: wp.array2d(dtype=Any),
 ):
     i, c = wp.tid()
-    size = planes.shape[1]
     p = points[i]
-    one = type(p[0])(1.0)
-    acc = type(p[0])(0.0)
-    for e in range(3):
-        u, v, au, av = _plane_uv(p, e)
-        fx, dx = _pixel(u, size, align)
-        fy, dy = _pixel(v, size, align)
-        x0f = wp.floor(fx)
-        y0f = wp.floor(fy)
-        x0 = int(x0f)
-        y0 = int(y0f)
-        wx1 = fx - x0f
-        wy1 = fy - y0f
-        wx0 = one - wx1
-        wy0 = one - wy1
-        acc += wy0 * (wx0 * _tap(planes, e, y0, x0, c, size) + wx1 * _tap(planes, e, y0, x0 + 1, c, size))
-        acc += wy1 * (wx0 * _tap(planes, e, y0 + 1, x0, c, size) + wx1 * _tap(planes, e, y0 + 1, x0 + 1, c, size))
-    out[i, c] = acc
+    plane = size * size * nch
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
+    out[i, c] = _bilerp(flat, w0, o0, c) + _bilerp(flat, w1, o1, c) + _bilerp(flat, w2, o2, c)
 
 
 @wp.func
-def _scatter(adj_planes: wp.array4d(dtype=Any), e: int, y: int, x: int, c: int, size: int, g: Any):
-    if x >= 0 and x < size and y >= 0 and y < size:
-        wp.atomic_add(adj_planes, e, y, x, c, g)
+def _scatter(adj: wp.array(dtype=Any), w: Any, o: wp.vec4i, c: int, g: Any):
+    zero = type(g)(0.0)
+    if w[0] != zero:
+        wp.atomic_add(adj, o[0] + c, w[0] * g)
+    if w[1] != zero:
+        wp.atomic_add(adj, o[1] + c, w[1] * g)
+    if w[2] != zero:
+        wp.atomic_add(adj, o[2] + c, w[2] * g)
+    if w[3] != zero:
+        wp.atomic_add(adj, o[3] + c, w[3] * g)
+
+
+@wp.func
+def _tap_value(flat: wp.array(dtype=Any), w: Any, o: wp.vec4i, k: int, c: int):
+    """Texel value of corner k (zero outside the plane, where the weight was zeroed)."""
+    if w[k] == type(w[k])(0.0):
+        return w[k]
+    return flat[o[k] + c]
+
+
+@wp.func
+def _point_grad(flat: wp.array(dtype=Any), w: Any, o: wp.vec4i, fx: Any, fy: Any, c: int, g: Any):
+    """d(sample)/d(pixel x), d(sample)/d(pixel y) of one plane and channel, times the upstream gradient g."""
+    one = type(g)(1.0)
+    v00 = _tap_value(flat, w, o, 0, c)
+    v01 = _tap_value(flat, w, o, 1, c)
+    v10 = _tap_value(flat, w, o, 2, c)
+    v11 = _tap_value(flat, w, o, 3, c)
+    gx = g * ((one - fy) * (v01 - v00) + fy * (v11 - v10))
+    gy = g * ((one - fx) * (v10 - v00) + fx * (v11 - v01))
+    return gx, gy
 
 
 @wp.kernel
 def triplane_adjoint_point(
-    planes: wp.array4d(dtype=Any),
+    flat: wp.array(dtype=Any),
     points: wp.array(dtype=Any),
+    size: int,
+    nch: int,
     align: int,
     adj_out: wp.array2d(dtype=Any),
     want_planes: int,
     want_points: int,
     # outputs
-    adj_planes: wp.array4d(dtype=Any),
+    adj_flat: wp.array(dtype=Any),
     adj_points: wp.array(dtype=Any),
 ):
-    """One thread per point: scatter into the plane gradient, and reduce the point gradient over channels."""
+    """One thread per point: scatter into the plane gradient and reduce the point gradient over channels."""
     i = wp.tid()
-    size = planes.shape[1]
-    nch = planes.shape[3]
     p = points[i]
+    plane = size * size * nch
     zero = type(p[0])(0.0)
-    one = type(p[0])(1.0)
-    gp = p * zero
-    for e in range(3):
-        u, v, au, av = _plane_uv(p, e)
-        fx, dx = _pixel(u, size, align)
-        fy, dy = _pixel(v, size, align)
-        x0f = wp.floor(fx)
-        y0f = wp.floor(fy)
-        x0 = int(x0f)
-        y0 = int(y0f)
-        wx1 = fx - x0f
-        wy1 = fy - y0f
-        wx0 = one - wx1
-        wy0 = one - wy1
-        gx = zero
-        gy = zero
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
+    if want_planes != 0:
         for c in range(nch):
             g = adj_out[i, c]
-            if want_planes != 0:
-                _scatter(adj_planes, e, y0, x0, c, size, g * wy0 * wx0)
-                _scatter(adj_planes, e, y0, x0 + 1, c, size, g * wy0 * wx1)
-                _scatter(adj_planes, e, y0 + 1, x0, c, size, g * wy1 * wx0)
-                _scatter(adj_planes, e, y0 + 1, x0 + 1, c, size, g * wy1 * wx1)
-            if want_points != 0:
-                v00 = _tap(planes, e, y0, x0, c, size)
-                v01 = _tap(planes, e, y0, x0 + 1, c, size)
-                v10 = _tap(planes, e, y0 + 1, x0, c, size)
-                v11 = _tap(planes, e, y0 + 1, x0 + 1, c, size)
-                gx += g * (wy0 * (v01 - v00) + wy1 * (v11 - v10))
-                gy += g * (wx0 * (v10 - v00) + wx1 * (v11 - v01))
-        if want_points != 0:
-            gp[au] = gp[au] + gx * dx
-            gp[av] = gp[av] + gy * dy
+            _scatter(adj_flat, w0, o0, c, g)
+            _scatter(adj_flat, w1, o1, c, g)
+            _scatter(adj_flat, w2, o2, c, g)
     if want_points != 0:
-        adj_points[i] = adj_points[i] + gp
+        # plane 0 is (x, y), plane 1 (y, z), plane 2 (x, z)
+        gx = zero
+        gy = zero
+        gz = zero
+        for c in range(nch):
+            g = adj_out[i, c]
+            a0, b0 = _point_grad(flat, w0, o0, fx0, fy0, c, g)
+            a1, b1 = _point_grad(flat, w1, o1, fx1, fy1, c, g)
+            a2, b2 = _point_grad(flat, w2, o2, fx2, fy2, c, g)
+            gx += a0 * dx0 + a2 * dx2
+            gy += b0 * dy0 + a1 * dx1
+            gz += b1 * dy1 + b2 * dy2
+        q = adj_points[i]
+        q[0] = q[0] + gx
+        q[1] = q[1] + gy
+        q[2] = q[2] + gz
+        adj_points[i] = q
 
 
 @wp.kernel
 def triplane_adjoint_planes_pc(
     points: wp.array(dtype=Any),
+    size: int,
+    nch: int,
     align: int,
     adj_out: wp.array2d(dtype=Any),
     # outputs
-    adj_planes: wp.array4d(dtype=Any),
+    adj_flat: wp.array(dtype=Any),
 ):
     """One thread per (point, channel): scatter into the plane gradient (coalesced atomics on CUDA)."""
     i, c = wp.tid()
-    size = adj_planes.shape[1]
     p = points[i]
-    one = type(p[0])(1.0)
+    plane = size * size * nch
     g = adj_out[i, c]
-    for e in range(3):
-        u, v, au, av = _plane_uv(p, e)
-        fx, dx = _pixel(u, size, align)
-        fy, dy = _pixel(v, size, align)
-        x0f = wp.floor(fx)
-        y0f = wp.floor(fy)
-        x0 = int(x0f)
-        y0 = int(y0f)
-        wx1 = fx - x0f
-        wy1 = fy - y0f
-        wx0 = one - wx1
-        wy0 = one - wy1
-        _scatter(adj_planes, e, y0, x0, c, size, g * wy0 * wx0)
-        _scatter(adj_planes, e, y0, x0 + 1, c, size, g * wy0 * wx1)
-        _scatter(adj_planes, e, y0 + 1, x0, c, size, g * wy1 * wx0)
-        _scatter(adj_planes, e, y0 + 1, x0 + 1, c, size, g * wy1 * wx1)
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
+    _scatter(adj_flat, w0, o0, c, g)
+    _scatter(adj_flat, w1, o1, c, g)
+    _scatter(adj_flat, w2, o2, c, g)
 
 
 def _overloads():
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
-        a4 = wp.array4d(dtype=scalar)
+        a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         pts = wp.array(dtype=vec)
-        wp.overload(triplane_forward_point, {"planes": a4, "points": pts, "out": a2})
-        wp.overload(triplane_forward_pc, {"planes": a4, "points": pts, "out": a2})
+        wp.overload(triplane_forward_point, {"flat": a1, "points": pts, "out": a2})
+        wp.overload(triplane_forward_pc, {"flat": a1, "points": pts, "out": a2})
         wp.overload(
-            triplane_adjoint_point,
-            {"planes": a4, "points": pts, "adj_out": a2, "adj_planes": a4, "adj_points": pts},
+            triplane_adjoint_point, {"flat": a1, "points": pts, "adj_out": a2, "adj_flat": a1, "adj_points": pts}
         )
-        wp.overload(triplane_adjoint_planes_pc, {"points": pts, "adj_out": a2, "adj_planes": a4})
+        wp.overload(triplane_adjoint_planes_pc, {"points": pts, "adj_out": a2, "adj_flat": a1})
 
 
 _overloads()
 
 
-def launch_forward(planes: wp.array, points: wp.array, align: bool, out: wp.array, per_channel: bool) -> None:
-    """out[N, C] = sum of the three bilinear plane samples at each point."""
+def launch_forward(flat: wp.array, points: wp.array, size: int, align: bool, out: wp.array, per_channel: bool):
+    """out[N, C] = sum of the three bilinear plane samples at each point; ``flat`` is the (3 R R C) planes."""
     n, c = out.shape
+    args = [flat, points, size, c, int(align)]
     if per_channel:
-        wp.launch(triplane_forward_pc, dim=(n, c), inputs=[planes, points, int(align)], outputs=[out])
+        wp.launch(triplane_forward_pc, dim=(n, c), inputs=args, outputs=[out])
     else:
-        wp.launch(triplane_forward_point, dim=n, inputs=[planes, points, int(align)], outputs=[out])
+        wp.launch(triplane_forward_point, dim=n, inputs=args, outputs=[out])
 
 
 def launch_adjoint(
-    planes: wp.array,
+    flat: wp.array,
     points: wp.array,
+    size: int,
     align: bool,
     adj_out: wp.array,
-    adj_planes: wp.array | None,
+    adj_flat: wp.array | None,
     adj_points: wp.array | None,
     per_channel: bool,
 ) -> None:
-    """Accumulate d(loss)/d(planes) and, if ``adj_points`` is given, d(loss)/d(points)."""
+    """Accumulate d(loss)/d(planes) into ``adj_flat`` and, if given, d(loss)/d(points) into ``adj_points``."""
     n, c = adj_out.shape
-    if per_channel and adj_planes is not None:
-        wp.launch(triplane_adjoint_planes_pc, dim=(n, c), inputs=[points, int(align), adj_out], outputs=[adj_planes])
-        if adj_points is None:
-            return
-        want_planes = 0
-    else:
-        want_planes = int(adj_planes is not None)
-    dummy_planes = adj_planes if adj_planes is not None else planes
-    dummy_points = adj_points if adj_points is not None else points
+    want_planes = adj_flat is not None
+    if per_channel and want_planes:
+        wp.launch(triplane_adjoint_planes_pc, dim=(n, c), inputs=[points, size, c, int(align), adj_out],
+                  outputs=[adj_flat])
+        want_planes = False
+    if not want_planes and adj_points is None:
+        return
     wp.launch(
         triplane_adjoint_point,
         dim=n,
-        inputs=[planes, points, int(align), adj_out, want_planes, int(adj_points is not None)],
-        outputs=[dummy_planes, dummy_points],
+        inputs=[flat, points, size, c, int(align), adj_out, int(want_planes), int(adj_points is not None)],
+        outputs=[adj_flat if adj_flat is not None else flat, adj_points if adj_points is not None else points],
     )

@@ -168,7 +168,7 @@ def test_antialias_moves_silhouette_to_fit_a_mask(device):
         loss.backward()
         first = first if first is not None else float(loss.detach())
         opt.step()
-    assert float(loss) < 0.05 * first
+    assert float(loss.detach()) < 0.05 * first
     torch.testing.assert_close(offset.detach()[:2], true_offset[:2], atol=0.01, rtol=0)
 
 
@@ -245,3 +245,18 @@ def test_rejects_bad_input():
     assert isinstance(frags, Fragments)
     with pytest.raises(Exception):
         frags.face_id = None  # frozen
+
+
+def test_raycast_visibility_cross_checks_zbuffer(device):
+    from tow3d_warp.ops import visibility_raycast
+
+    mesh = _chair()
+    verts = torch.tensor(mesh.vertices, dtype=torch.float32, device=device)
+    faces = torch.tensor(mesh.faces, device=device)
+    mvp, _ = orbit_cameras(3, radius=1.6, elevation_deg=25.0, azimuth_offset_deg=15.0, device=device)
+    zbuf = rasterize(verts, faces, mvp, 64).face_id
+    rays = visibility_raycast(verts, faces, mvp, 64)
+    assert rays.shape == zbuf.shape and rays.dtype == torch.int32
+    assert ((rays >= 0) == (zbuf >= 0)).float().mean() > 0.99
+    both = (rays >= 0) & (zbuf >= 0)
+    assert (rays[both] == zbuf[both]).float().mean() > 0.98

@@ -25,6 +25,8 @@ _EXPORTS = {
         "rasterize_torch",
         "interpolate_torch",
         "antialias_torch",
+        "edge_adjacency",
+        "visibility_raycast",
     ],
     "camera": ["look_at", "perspective", "orbit_cameras"],
     "arap": ["knn", "arap_rotations", "arap_energy", "arap_solve", "arap_rotations_torch", "arap_energy_torch"],

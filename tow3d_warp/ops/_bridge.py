@@ -135,21 +135,25 @@ class TapeProgram:
     def __init__(self):
         self.tape = wp.Tape()
         self.grad_enabled = True
-        self._inputs: list[tuple[wp.array, torch.Tensor] | None] = []  # per tensor argument
+        self._inputs: list[tuple[wp.array, torch.Tensor, torch.Size] | None] = []  # per tensor argument
         self._outputs: list[tuple[wp.array, torch.Tensor] | None] = []  # per returned tensor
         self._scratch: list[tuple[wp.array, torch.Tensor]] = []
 
     # wrapping ---------------------------------------------------------------------------------------------------
-    def input(self, t: torch.Tensor | None, dtype, grad: bool) -> wp.array | None:
-        """Wrap a torch input (detached, zero copy); ``grad`` asks for its gradient."""
+    def input(self, t: torch.Tensor | None, dtype, grad: bool, flatten: bool = False) -> wp.array | None:
+        """Wrap a torch input (detached, zero copy); ``grad`` asks for its gradient; ``flatten`` wraps it as 1-D
+        (its gradient still comes back in the input's shape)."""
         if t is None:
             self._inputs.append(None)
             return None
         t = t.detach()
         if not t.is_contiguous():
             t = t.contiguous()
+        shape = t.shape
+        if flatten:
+            t = t.reshape(-1)
         a = wp.from_torch(t, dtype=dtype, requires_grad=False)
-        self._inputs.append((a, t) if grad and self.grad_enabled else None)
+        self._inputs.append((a, t, shape) if grad and self.grad_enabled else None)
         return a
 
     def output(self, shape, dtype, torch_dtype: torch.dtype, device: torch.device, grad: bool, zero: bool = True):
@@ -202,10 +206,10 @@ class TapeProgram:
                 if slot is None:
                     in_grads.append(None)
                     continue
-                a, t = slot
+                a, t, shape = slot
                 g = torch.zeros_like(t)
                 a.grad = wp.from_torch(g, dtype=a.dtype)
-                in_grads.append(g)
+                in_grads.append(g.reshape(shape))
             for a, t in self._scratch:
                 a.grad = wp.from_torch(torch.zeros_like(t), dtype=a.dtype)
             if any_grad:
@@ -218,7 +222,6 @@ class TapeFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, program: TapeProgram, device: torch.device, *tensors):
-        program.grad_enabled = any(isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
         with on_device(device):
             outputs = program.run(*tensors)
         ctx.program = program
@@ -237,6 +240,9 @@ class TapeFunction(torch.autograd.Function):
 
 def apply_program(program: TapeProgram, device: torch.device, *tensors) -> tuple[torch.Tensor, ...]:
     """Evaluate ``program`` on ``tensors`` (each may require grad) and return its outputs as torch tensors."""
+    # decided here: inside autograd.Function.forward grad mode is always off
+    program.grad_enabled = torch.is_grad_enabled() and any(
+        isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
     return TapeFunction.apply(program, device, *tensors)
 
 

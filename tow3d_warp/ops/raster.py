@@ -21,6 +21,7 @@ from ._bridge import (
     check_same_dtype,
     check_tensor,
     mat_type,
+    on_device,
     scalar_type,
     vec_type,
 )
@@ -113,6 +114,23 @@ class _RasterProgram(TapeProgram):
         with self.recording():
             K.launch_barycentrics(screen, wf, wfid, wbary, wdepth)
         return fid, bary, depth
+
+
+def visibility_raycast(verts: torch.Tensor, faces: torch.Tensor, mvp: torch.Tensor, resolution) -> torch.Tensor:
+    """Face ids ``(B, H, W)`` int32 by casting a ray through each pixel centre against a ``wp.Mesh`` BVH (float32).
+
+    The z-buffer in :func:`rasterize` was chosen over this by measurement (docs/PERFORMANCE.md); this stays as an
+    independent cross-check of visibility."""
+    device = _check_mesh(verts, faces, mvp)
+    h, w = _resolution(resolution)
+    out = torch.empty((mvp.shape[0], h, w), dtype=torch.int32, device=device)
+    with on_device(device):
+        points = wp.from_torch(verts.detach().to(torch.float32).contiguous(), dtype=wp.vec3f)
+        indices = wp.from_torch(faces.detach().to(torch.int32).reshape(-1).contiguous())
+        inv = wp.from_torch(torch.linalg.inv(mvp.detach().to(torch.float64)).to(torch.float32).contiguous(),
+                            dtype=wp.mat44f)
+        K.launch_raycast(points, indices, inv, wp.from_torch(out))
+    return out
 
 
 def rasterize(verts: torch.Tensor, faces: torch.Tensor, mvp: torch.Tensor, resolution) -> Fragments:

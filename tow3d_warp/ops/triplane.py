@@ -21,23 +21,16 @@ class _TriplaneProgram(TapeProgram):
         s, v3 = scalar_type(dtype), vec_type(3, dtype)
         want_planes = planes.requires_grad
         want_points = self.points_grad and points.requires_grad
-        wplanes = self.input(planes, s, want_planes)
+        wflat = self.input(planes, s, want_planes, flatten=True)
         wpoints = self.input(points, v3, want_points)
-        n, c = points.shape[0], planes.shape[3]
+        n, r, c = points.shape[0], planes.shape[1], planes.shape[3]
         wout, out = self.output((n, c), s, dtype, planes.device, grad=True, zero=False)
         per_channel = planes.device.type == "cuda"
-        K.launch_forward(wplanes, wpoints, self.align, wout, per_channel)
+        K.launch_forward(wflat, wpoints, r, self.align, wout, per_channel)
 
         def adjoint():
-            K.launch_adjoint(
-                wplanes,
-                wpoints,
-                self.align,
-                wout.grad,
-                wplanes.grad if want_planes else None,
-                wpoints.grad if want_points else None,
-                per_channel,
-            )
+            K.launch_adjoint(wflat, wpoints, r, self.align, wout.grad, wflat.grad if want_planes else None,
+                             wpoints.grad if want_points else None, per_channel)
 
         self.record_adjoint(adjoint)
         return (out,)
