@@ -86,7 +86,7 @@ def check_index(name: str, t, upper: int, *, shape=None) -> torch.Tensor:
     """An integer index tensor whose values lie in [0, upper)."""
     check_tensor(name, t, shape=shape, dtypes=(torch.int32, torch.int64), finite=False)
     if t.numel():
-        lo, hi = int(t.min()), int(t.max())
+        lo, hi = (int(v) for v in torch.aminmax(t))
         if lo < 0 or hi >= upper:
             raise ValueError(f"{name} holds indices in [{lo}, {hi}], outside [0, {upper})")
     return t
