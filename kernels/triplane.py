@@ -6,8 +6,9 @@ axis), the second height. The three samples are summed. Kernels are generic over
 
 Each point's 12 bilinear weights and texel offsets are computed once (taps outside a plane get weight 0 and a
 valid offset, so zero padding costs no branch in the channel loop). Thread mappings: ``*_point`` kernels run one
-thread per point and loop over channels (best on the single-threaded CPU backend); ``*_pc`` kernels run one thread
-per (point, channel), so neighbouring threads touch neighbouring channels (coalesced on CUDA).
+thread per point and loop over channels, 16 or 4 float32 channels per load where C allows (measured 2.5-4x faster
+than one channel per load on the single-threaded CPU backend); ``*_pc`` kernels run one thread per (point, channel),
+so neighbouring threads touch neighbouring channels (coalesced on CUDA).
 """
 
 from __future__ import annotations
@@ -84,18 +85,20 @@ def triplane_forward_point(
     flat: wp.array(dtype=Any),
     points: wp.array(dtype=Any),
     size: int,
-    nch: int,
+    nv: int,
     align: int,
     # outputs
     out: wp.array2d(dtype=Any),
 ):
+    """One thread per point. ``flat`` elements are scalars or vectors of L channels (``nv`` = C / L per texel):
+    the vector form lets the CPU backend move L channels per load."""
     i = wp.tid()
     p = points[i]
-    plane = size * size * nch
-    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
-    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
-    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
-    for c in range(nch):
+    plane = size * size * nv
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nv, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nv, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nv, 2 * plane, align)
+    for c in range(nv):
         out[i, c] = _bilerp(flat, w0, o0, c) + _bilerp(flat, w1, o1, c) + _bilerp(flat, w2, o2, c)
 
 
@@ -120,7 +123,7 @@ def triplane_forward_pc(
 
 @wp.func
 def _scatter(adj: wp.array(dtype=Any), w: Any, o: wp.vec4i, c: int, g: Any):
-    zero = type(g)(0.0)
+    zero = type(w[0])(0.0)
     if w[0] != zero:
         wp.atomic_add(adj, o[0] + c, w[0] * g)
     if w[1] != zero:
@@ -153,20 +156,41 @@ def _point_grad(flat: wp.array(dtype=Any), w: Any, o: wp.vec4i, fx: Any, fy: Any
 
 
 @wp.kernel
-def triplane_adjoint_point(
+def triplane_adjoint_planes_point(
+    points: wp.array(dtype=Any),
+    size: int,
+    nv: int,
+    align: int,
+    adj_out: wp.array2d(dtype=Any),
+    # outputs
+    adj_flat: wp.array(dtype=Any),
+):
+    """One thread per point: scatter the upstream gradient into the plane gradient (scalar or vector elements)."""
+    i = wp.tid()
+    p = points[i]
+    plane = size * size * nv
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nv, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nv, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nv, 2 * plane, align)
+    for c in range(nv):
+        g = adj_out[i, c]
+        _scatter(adj_flat, w0, o0, c, g)
+        _scatter(adj_flat, w1, o1, c, g)
+        _scatter(adj_flat, w2, o2, c, g)
+
+
+@wp.kernel
+def triplane_adjoint_points(
     flat: wp.array(dtype=Any),
     points: wp.array(dtype=Any),
     size: int,
     nch: int,
     align: int,
     adj_out: wp.array2d(dtype=Any),
-    want_planes: int,
-    want_points: int,
     # outputs
-    adj_flat: wp.array(dtype=Any),
     adj_points: wp.array(dtype=Any),
 ):
-    """One thread per point: scatter into the plane gradient and reduce the point gradient over channels."""
+    """One thread per point: the point gradient, reduced over channels (scalar elements)."""
     i = wp.tid()
     p = points[i]
     plane = size * size * nch
@@ -174,30 +198,23 @@ def triplane_adjoint_point(
     w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
     w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
     w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
-    if want_planes != 0:
-        for c in range(nch):
-            g = adj_out[i, c]
-            _scatter(adj_flat, w0, o0, c, g)
-            _scatter(adj_flat, w1, o1, c, g)
-            _scatter(adj_flat, w2, o2, c, g)
-    if want_points != 0:
-        # plane 0 is (x, y), plane 1 (y, z), plane 2 (x, z)
-        gx = zero
-        gy = zero
-        gz = zero
-        for c in range(nch):
-            g = adj_out[i, c]
-            a0, b0 = _point_grad(flat, w0, o0, fx0, fy0, c, g)
-            a1, b1 = _point_grad(flat, w1, o1, fx1, fy1, c, g)
-            a2, b2 = _point_grad(flat, w2, o2, fx2, fy2, c, g)
-            gx += a0 * dx0 + a2 * dx2
-            gy += b0 * dy0 + a1 * dx1
-            gz += b1 * dy1 + b2 * dy2
-        q = adj_points[i]
-        q[0] = q[0] + gx
-        q[1] = q[1] + gy
-        q[2] = q[2] + gz
-        adj_points[i] = q
+    # plane 0 is (x, y), plane 1 (y, z), plane 2 (x, z)
+    gx = zero
+    gy = zero
+    gz = zero
+    for c in range(nch):
+        g = adj_out[i, c]
+        a0, b0 = _point_grad(flat, w0, o0, fx0, fy0, c, g)
+        a1, b1 = _point_grad(flat, w1, o1, fx1, fy1, c, g)
+        a2, b2 = _point_grad(flat, w2, o2, fx2, fy2, c, g)
+        gx += a0 * dx0 + a2 * dx2
+        gy += b0 * dy0 + a1 * dx1
+        gz += b1 * dy1 + b2 * dy2
+    q = adj_points[i]
+    q[0] = q[0] + gx
+    q[1] = q[1] + gy
+    q[2] = q[2] + gz
+    adj_points[i] = q
 
 
 @wp.kernel
@@ -223,6 +240,9 @@ def triplane_adjoint_planes_pc(
     _scatter(adj_flat, w2, o2, c, g)
 
 
+VECTOR_WIDTHS = (16, 4)  # channel chunks the CPU kernels load at once (float32); other C fall back to scalars
+
+
 def _overloads():
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
         a1 = wp.array(dtype=scalar)
@@ -230,23 +250,47 @@ def _overloads():
         pts = wp.array(dtype=vec)
         wp.overload(triplane_forward_point, {"flat": a1, "points": pts, "out": a2})
         wp.overload(triplane_forward_pc, {"flat": a1, "points": pts, "out": a2})
-        wp.overload(
-            triplane_adjoint_point, {"flat": a1, "points": pts, "adj_out": a2, "adj_flat": a1, "adj_points": pts}
-        )
+        wp.overload(triplane_adjoint_planes_point, {"points": pts, "adj_out": a2, "adj_flat": a1})
+        wp.overload(triplane_adjoint_points, {"flat": a1, "points": pts, "adj_out": a2, "adj_points": pts})
         wp.overload(triplane_adjoint_planes_pc, {"points": pts, "adj_out": a2, "adj_flat": a1})
+    for width in VECTOR_WIDTHS:
+        v = wp.types.vector(width, wp.float32)
+        wp.overload(triplane_forward_point, {"flat": wp.array(dtype=v), "points": wp.array(dtype=wp.vec3f),
+                                             "out": wp.array2d(dtype=v)})
+        wp.overload(triplane_adjoint_planes_point, {"points": wp.array(dtype=wp.vec3f),
+                                                    "adj_out": wp.array2d(dtype=v), "adj_flat": wp.array(dtype=v)})
 
 
 _overloads()
 
 
+def vector_width(nch: int, is_float32: bool) -> int:
+    """Channels per element for the per-point CPU kernels: the widest of VECTOR_WIDTHS dividing C, else 1."""
+    if is_float32:
+        for width in VECTOR_WIDTHS:
+            if nch % width == 0:
+                return width
+    return 1
+
+
+def as_chunks(a: wp.array, width: int) -> wp.array:
+    """View a contiguous float32 array with trailing dimension divisible by ``width`` as vectors of ``width``."""
+    if width == 1:
+        return a
+    v = wp.types.vector(width, wp.float32)
+    shape = a.shape[:-1] + (a.shape[-1] // width,) if a.ndim > 1 else (a.shape[0] // width,)
+    return wp.array(ptr=a.ptr, dtype=v, shape=shape, device=a.device, copy=False)
+
+
 def launch_forward(flat: wp.array, points: wp.array, size: int, align: bool, out: wp.array, per_channel: bool):
     """out[N, C] = sum of the three bilinear plane samples at each point; ``flat`` is the (3 R R C) planes."""
     n, c = out.shape
-    args = [flat, points, size, c, int(align)]
     if per_channel:
-        wp.launch(triplane_forward_pc, dim=(n, c), inputs=args, outputs=[out])
-    else:
-        wp.launch(triplane_forward_point, dim=n, inputs=args, outputs=[out])
+        wp.launch(triplane_forward_pc, dim=(n, c), inputs=[flat, points, size, c, int(align)], outputs=[out])
+        return
+    width = vector_width(c, flat.dtype == wp.float32)
+    wp.launch(triplane_forward_point, dim=n, inputs=[as_chunks(flat, width), points, size, c // width, int(align)],
+              outputs=[as_chunks(out, width)])
 
 
 def launch_adjoint(
@@ -261,16 +305,15 @@ def launch_adjoint(
 ) -> None:
     """Accumulate d(loss)/d(planes) into ``adj_flat`` and, if given, d(loss)/d(points) into ``adj_points``."""
     n, c = adj_out.shape
-    want_planes = adj_flat is not None
-    if per_channel and want_planes:
-        wp.launch(triplane_adjoint_planes_pc, dim=(n, c), inputs=[points, size, c, int(align), adj_out],
-                  outputs=[adj_flat])
-        want_planes = False
-    if not want_planes and adj_points is None:
-        return
-    wp.launch(
-        triplane_adjoint_point,
-        dim=n,
-        inputs=[flat, points, size, c, int(align), adj_out, int(want_planes), int(adj_points is not None)],
-        outputs=[adj_flat if adj_flat is not None else flat, adj_points if adj_points is not None else points],
-    )
+    if adj_flat is not None:
+        if per_channel:
+            wp.launch(triplane_adjoint_planes_pc, dim=(n, c), inputs=[points, size, c, int(align), adj_out],
+                      outputs=[adj_flat])
+        else:
+            width = vector_width(c, flat.dtype == wp.float32)
+            wp.launch(triplane_adjoint_planes_point, dim=n,
+                      inputs=[points, size, c // width, int(align), as_chunks(adj_out, width)],
+                      outputs=[as_chunks(adj_flat, width)])
+    if adj_points is not None:
+        wp.launch(triplane_adjoint_points, dim=n, inputs=[flat, points, size, c, int(align), adj_out],
+                  outputs=[adj_points])

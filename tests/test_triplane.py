@@ -19,21 +19,22 @@ def _grid_sample_direct(planes, points, align):
     return out
 
 
+@pytest.mark.parametrize("channels", [32, 8, 3])  # 16-wide, 4-wide and scalar channel chunks in the CPU kernels
 @pytest.mark.parametrize("align", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_values_and_grads_match_grid_sample(device, align, dtype):
+def test_values_and_grads_match_grid_sample(device, align, dtype, channels):
     g = torch.Generator().manual_seed(1)
-    planes = torch.randn(3, 17, 17, 8, generator=g, dtype=dtype).to(device).requires_grad_(True)
+    planes = torch.randn(3, 17, 17, channels, generator=g, dtype=dtype).to(device).requires_grad_(True)
     # beyond [-1, 1] too, so the zero padding is exercised
     points = (torch.rand(500, 3, generator=g, dtype=dtype) * 2.4 - 1.2).to(device).requires_grad_(True)
     out = sample_triplane(planes, points, align_corners=align, points_grad=True)
     ref = _grid_sample_direct(planes, points, align)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
-    assert out.shape == (500, 8)
+    assert out.shape == (500, channels)
     torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
     torch.testing.assert_close(sample_triplane_torch(planes, points, align), ref, rtol=tol, atol=tol)
     # a random, non-contiguous upstream gradient
-    up = torch.randn(8, 500, generator=g, dtype=dtype).to(device).t()
+    up = torch.randn(channels, 500, generator=g, dtype=dtype).to(device).t()
     assert not up.is_contiguous()
     ga = torch.autograd.grad(out, (planes, points), up)
     gb = torch.autograd.grad(ref, (planes, points), up)
