@@ -100,12 +100,19 @@ def scalar_type(dtype: torch.dtype):
     return {torch.float32: wp.float32, torch.float64: wp.float64}[dtype]
 
 
+_VEC = {(3, torch.float32): wp.vec3f, (4, torch.float32): wp.vec4f, (3, torch.float64): wp.vec3d,
+        (4, torch.float64): wp.vec4d}
+_MAT = {(3, torch.float32): wp.mat33f, (4, torch.float32): wp.mat44f, (3, torch.float64): wp.mat33d,
+        (4, torch.float64): wp.mat44d}
+
+
 def vec_type(n: int, dtype: torch.dtype):
-    return wp.types.vector(n, scalar_type(dtype))
+    """Warp's own vector class (an equal but distinct class makes every launch take a slow type comparison)."""
+    return _VEC.get((n, dtype)) or wp.types.vector(n, scalar_type(dtype))
 
 
 def mat_type(n: int, dtype: torch.dtype):
-    return wp.types.matrix((n, n), scalar_type(dtype))
+    return _MAT.get((n, dtype)) or wp.types.matrix((n, n), scalar_type(dtype))
 
 
 @contextmanager
