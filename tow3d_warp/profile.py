@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -248,6 +249,17 @@ OPS = {"triplane": _triplane_rows, "raster": _raster_rows, "arap": _arap_rows, "
 # ----------------------------------------------------------------------------------------------------------------
 
 
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def environment(device: torch.device) -> dict:
     import warp as wp
 
@@ -260,7 +272,8 @@ def environment(device: torch.device) -> dict:
         "torch_threads": torch.get_num_threads(),
         "command": " ".join(sys.argv),
         "platform": platform.platform(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": _cpu_name(),
+        "cpu_count": os.cpu_count(),
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
