@@ -76,6 +76,16 @@ def _corners(u: Any, v: Any, size: int, nch: int, base: int, align: int):
 
 
 @wp.func
+def _three_planes(p: Any, size: int, nv: int, align: int):
+    """Weights and offsets of the four taps in each plane: (x, y), (y, z), (x, z)."""
+    plane = size * size * nv
+    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nv, 0, align)
+    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nv, plane, align)
+    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nv, 2 * plane, align)
+    return w0, o0, w1, o1, w2, o2
+
+
+@wp.func
 def _bilerp(flat: wp.array(dtype=Any), w: Any, o: wp.vec4i, c: int):
     return w[0] * flat[o[0] + c] + w[1] * flat[o[1] + c] + w[2] * flat[o[2] + c] + w[3] * flat[o[3] + c]
 
@@ -94,10 +104,7 @@ def triplane_forward_point(
     the vector form lets the CPU backend move L channels per load."""
     i = wp.tid()
     p = points[i]
-    plane = size * size * nv
-    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nv, 0, align)
-    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nv, plane, align)
-    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nv, 2 * plane, align)
+    w0, o0, w1, o1, w2, o2 = _three_planes(p, size, nv, align)
     for c in range(nv):
         out[i, c] = _bilerp(flat, w0, o0, c) + _bilerp(flat, w1, o1, c) + _bilerp(flat, w2, o2, c)
 
@@ -114,10 +121,7 @@ def triplane_forward_pc(
 ):
     i, c = wp.tid()
     p = points[i]
-    plane = size * size * nch
-    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
-    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
-    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
+    w0, o0, w1, o1, w2, o2 = _three_planes(p, size, nch, align)
     out[i, c] = _bilerp(flat, w0, o0, c) + _bilerp(flat, w1, o1, c) + _bilerp(flat, w2, o2, c)
 
 
@@ -168,10 +172,7 @@ def triplane_adjoint_planes_point(
     """One thread per point: scatter the upstream gradient into the plane gradient (scalar or vector elements)."""
     i = wp.tid()
     p = points[i]
-    plane = size * size * nv
-    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nv, 0, align)
-    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nv, plane, align)
-    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nv, 2 * plane, align)
+    w0, o0, w1, o1, w2, o2 = _three_planes(p, size, nv, align)
     for c in range(nv):
         g = adj_out[i, c]
         _scatter(adj_flat, w0, o0, c, g)
@@ -230,11 +231,8 @@ def triplane_adjoint_planes_pc(
     """One thread per (point, channel): scatter into the plane gradient (coalesced atomics on CUDA)."""
     i, c = wp.tid()
     p = points[i]
-    plane = size * size * nch
     g = adj_out[i, c]
-    w0, o0, fx0, fy0, dx0, dy0 = _corners(p[0], p[1], size, nch, 0, align)
-    w1, o1, fx1, fy1, dx1, dy1 = _corners(p[1], p[2], size, nch, plane, align)
-    w2, o2, fx2, fy2, dx2, dy2 = _corners(p[0], p[2], size, nch, 2 * plane, align)
+    w0, o0, w1, o1, w2, o2 = _three_planes(p, size, nch, align)
     _scatter(adj_flat, w0, o0, c, g)
     _scatter(adj_flat, w1, o1, c, g)
     _scatter(adj_flat, w2, o2, c, g)
