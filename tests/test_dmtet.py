@@ -123,7 +123,7 @@ def test_matches_torch_reference(device, dtype, index_dtype):
     tol = 1e-6 if dtype == torch.float32 else 1e-13
     torch.testing.assert_close(mv, rv, rtol=tol, atol=tol)
     # the ordering convention: vertices sorted by their edge key, faces by tet (checked on the topology)
-    codes = (sdf[tets.long()] > 0).long() @ torch.tensor([1, 2, 4, 8], device=device)
+    codes = ((sdf[tets.long()] > 0).long() * torch.tensor([1, 2, 4, 8], device=device)).sum(1)  # no int matmul on CUDA
     crossed = ((codes != 0) & (codes != 15)).sum()
     ntri = torch.tensor([0, 1, 1, 2, 1, 2, 2, 1, 1, 2, 2, 1, 2, 1, 1, 0], device=device)[codes].sum()
     assert crossed > 0 and mf.shape[0] == int(ntri)
@@ -140,7 +140,7 @@ def test_every_case_is_closed_and_outward(device):
     verts, tets = tet_grid(5, device=device, dtype=torch.float64)
     sdf = torch.randn(verts.shape[0], generator=g, dtype=torch.float64).to(device)
     sdf[(verts.abs() == 0.5).any(1)] = -1.0  # outside on the boundary, so the mesh is closed
-    codes = (sdf[tets] > 0).long() @ torch.tensor([1, 2, 4, 8], device=device)
+    codes = ((sdf[tets] > 0).long() * torch.tensor([1, 2, 4, 8], device=device)).sum(1)  # no int matmul on CUDA
     assert len(torch.unique(codes)) == 16
     mv, mf = marching_tets(verts, tets, sdf)
     mesh = trimesh.Trimesh(mv.cpu().numpy(), mf.cpu().numpy(), process=False)
