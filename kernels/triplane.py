@@ -239,6 +239,7 @@ def triplane_adjoint_planes_pc(
 
 
 VECTOR_WIDTHS = (16, 4)  # channel chunks the CPU kernels load at once (float32); other C fall back to scalars
+PC_WIDTH = 4  # channels per thread in the per-(point, channel) CUDA kernels (float32)
 
 
 def _overloads():
@@ -257,6 +258,11 @@ def _overloads():
                                              "out": wp.array2d(dtype=v)})
         wp.overload(triplane_adjoint_planes_point, {"points": wp.array(dtype=wp.vec3f),
                                                     "adj_out": wp.array2d(dtype=v), "adj_flat": wp.array(dtype=v)})
+    v4 = wp.vec4f
+    wp.overload(triplane_forward_pc, {"flat": wp.array(dtype=v4), "points": wp.array(dtype=wp.vec3f),
+                                      "out": wp.array2d(dtype=v4)})
+    wp.overload(triplane_adjoint_planes_pc, {"points": wp.array(dtype=wp.vec3f), "adj_out": wp.array2d(dtype=v4),
+                                             "adj_flat": wp.array(dtype=v4)})
 
 
 _overloads()
@@ -284,7 +290,10 @@ def launch_forward(flat: wp.array, points: wp.array, size: int, align: bool, out
     """out[N, C] = sum of the three bilinear plane samples at each point; ``flat`` is the (3 R R C) planes."""
     n, c = out.shape
     if per_channel:
-        wp.launch(triplane_forward_pc, dim=(n, c), inputs=[flat, points, size, c, int(align)], outputs=[out])
+        # one thread per (point, chunk of 4 channels) when C allows: 16-byte loads, a quarter of the weight math
+        width = PC_WIDTH if (flat.dtype == wp.float32 and c % PC_WIDTH == 0) else 1
+        wp.launch(triplane_forward_pc, dim=(n, c // width), inputs=[as_chunks(flat, width), points, size, c // width,
+                                                                    int(align)], outputs=[as_chunks(out, width)])
         return
     width = vector_width(c, flat.dtype == wp.float32)
     wp.launch(triplane_forward_point, dim=n, inputs=[as_chunks(flat, width), points, size, c // width, int(align)],
@@ -305,8 +314,10 @@ def launch_adjoint(
     n, c = adj_out.shape
     if adj_flat is not None:
         if per_channel:
-            wp.launch(triplane_adjoint_planes_pc, dim=(n, c), inputs=[points, size, c, int(align), adj_out],
-                      outputs=[adj_flat])
+            width = PC_WIDTH if (flat.dtype == wp.float32 and c % PC_WIDTH == 0) else 1
+            wp.launch(triplane_adjoint_planes_pc, dim=(n, c // width),
+                      inputs=[points, size, c // width, int(align), as_chunks(adj_out, width)],
+                      outputs=[as_chunks(adj_flat, width)])
         else:
             width = vector_width(c, flat.dtype == wp.float32)
             wp.launch(triplane_adjoint_planes_point, dim=n,

@@ -101,3 +101,25 @@ def test_rejects_bad_dtype_nan_and_mixes():
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="all inputs must be on one device"):
             sample_triplane(planes.cuda(), torch.zeros(5, 3))
+
+
+@pytest.mark.parametrize("channels", [32, 3])
+@pytest.mark.parametrize("per_channel", [True, False])
+def test_both_thread_mappings_match_reference(device, per_channel, channels):
+    """The CUDA mapping (a thread per point and channel chunk) and the CPU one (a thread per point) give the same
+    values and gradients on any device, so the mapping not chosen for this device is tested too."""
+    from tow3d_warp.ops._bridge import apply_program
+    from tow3d_warp.ops.triplane import _TriplaneProgram
+
+    g = torch.Generator().manual_seed(5)
+    planes = torch.randn(3, 9, 9, channels, generator=g).to(device).requires_grad_(True)
+    points = (torch.rand(300, 3, generator=g) * 2.2 - 1.1).to(device).requires_grad_(True)
+    (out,) = apply_program(_TriplaneProgram(False, True, per_channel=per_channel), torch.device(device), planes,
+                           points)
+    ref = sample_triplane_torch(planes, points)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    up = torch.randn_like(out)
+    ga = torch.autograd.grad(out, (planes, points), up)
+    gb = torch.autograd.grad(ref, (planes, points), up)
+    torch.testing.assert_close(ga[0], gb[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ga[1], gb[1], rtol=1e-4, atol=1e-4)

@@ -11,10 +11,11 @@ from ._bridge import scalar_type
 
 
 class _TriplaneProgram(TapeProgram):
-    def __init__(self, align_corners: bool, points_grad: bool):
+    def __init__(self, align_corners: bool, points_grad: bool, per_channel: bool | None = None):
         super().__init__()
         self.align = align_corners
         self.points_grad = points_grad
+        self.per_channel = per_channel  # thread mapping; None: per (point, channel chunk) on CUDA, per point on CPU
 
     def run(self, planes: torch.Tensor, points: torch.Tensor):
         dtype = planes.dtype
@@ -25,7 +26,7 @@ class _TriplaneProgram(TapeProgram):
         wpoints = self.input(points, v3, want_points)
         n, r, c = points.shape[0], planes.shape[1], planes.shape[3]
         wout, out = self.output((n, c), s, dtype, planes.device, grad=True, zero=False)
-        per_channel = planes.device.type == "cuda"
+        per_channel = planes.device.type == "cuda" if self.per_channel is None else self.per_channel
         K.launch_forward(wflat, wpoints, r, self.align, wout, per_channel)
 
         def adjoint():
