@@ -5,7 +5,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 DEVICE  ?= cpu
 
-.PHONY: test demo profile venv clean
+.PHONY: test demo profile venv clean system-deps
 
 venv: $(STAMP)
 
@@ -17,7 +17,11 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-test: $(STAMP)
+# Debian packages the data tests need (sweethome3d-furniture); idempotent, skips without root
+system-deps:
+	sh scripts/install-system-deps.sh
+
+test: $(STAMP) system-deps
 	$(VPY) -m pytest -q
 
 # Main job so far: the kernel profiler on the CPU (smaller sweep; `make profile` runs the full one)

@@ -6,6 +6,7 @@
 | ``rasterize``, ``interpolate``, ``antialias``, ``render`` | ``ops.raster`` | ``*_torch`` in the same module |
 | ``arap_rotations``, ``arap_energy``, ``arap_solve``, ``knn`` | ``ops.arap`` | ``*_torch`` in the same module |
 | ``tet_grid``, ``marching_tets`` | ``ops.dmtet`` | ``marching_tets_torch`` |
+| ``mesh_sdf``, ``MeshSDF`` (forward only) | ``ops.sdf`` | ``mesh_sdf_torch`` |
 
 Names are resolved lazily so that importing one op does not import (or compile) the others.
 """
@@ -31,6 +32,7 @@ _EXPORTS = {
     "camera": ["look_at", "perspective", "orbit_cameras"],
     "arap": ["knn", "arap_rotations", "arap_energy", "arap_solve", "arap_rotations_torch", "arap_energy_torch"],
     "dmtet": ["tet_grid", "marching_tets", "marching_tets_torch"],
+    "sdf": ["mesh_sdf", "MeshSDF", "mesh_sdf_torch", "winding_number_torch"],
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)
