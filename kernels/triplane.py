@@ -314,10 +314,9 @@ def launch_adjoint(
     n, c = adj_out.shape
     if adj_flat is not None:
         if per_channel:
-            width = PC_WIDTH if (flat.dtype == wp.float32 and c % PC_WIDTH == 0) else 1
-            wp.launch(triplane_adjoint_planes_pc, dim=(n, c // width),
-                      inputs=[points, size, c // width, int(align), as_chunks(adj_out, width)],
-                      outputs=[as_chunks(adj_flat, width)])
+            # scalar atomics: vector atomics measured 2x slower on an H100 (docs/PERFORMANCE.md)
+            wp.launch(triplane_adjoint_planes_pc, dim=(n, c), inputs=[points, size, c, int(align), adj_out],
+                      outputs=[adj_flat])
         else:
             width = vector_width(c, flat.dtype == wp.float32)
             wp.launch(triplane_adjoint_planes_point, dim=n,
