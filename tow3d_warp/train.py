@@ -16,6 +16,12 @@ The noise and the prior make neighbourhoods of the codes decode to shapes (a VAE
 ``z ~ N(0, I)`` at sampling time lands among them; truncation towards ``w_avg`` (the mean mapped w of the codes)
 pulls samples further in. See docs/MODELS.md for the measured choices.
 
+Two departures from GET3D's initialisation make the conv generator trainable in minutes on a CPU
+(:func:`init_for_training`, :func:`_position_maps`): the to-plane layers start small (so the first SDF/colour
+values have the targets' magnitude), and the synthesis layers' constant noise maps of the coarse blocks
+(<= 8^2) become learnable positional maps while all other noise is switched off. The state-dict keys and the
+generator's code are GET3D's; a trained model runs on the unchanged ``GET3DGenerator``.
+
 Files in the output folder: ``checkpoint.pt`` (everything needed to resume; written atomically every
 ``checkpoint_every`` steps), ``log.jsonl`` (one line of losses per ``log_every`` steps), ``pool/`` (cached sample
 pools) and the final model file (:mod:`tow3d_warp.models` format, default ``model.pt``).
@@ -120,7 +126,7 @@ class TrainSettings:
     warmup: int = 50
     position_maps: bool = True
     position_map_lr: float = 2.0
-    position_map_max_res: int = 16
+    position_map_max_res: int = 8
     init_geo_scale: float = 0.05
     init_tex_scale: float = 0.3
     lr_final_ratio: float = 0.1
@@ -135,6 +141,8 @@ class TrainSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainSettings.{name} must be an int >= 1, got {v!r}")
+        if self.n_eikonal > self.n_near:
+            raise ValueError(f"TrainSettings.n_eikonal ({self.n_eikonal}) must be <= n_near ({self.n_near})")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise ValueError(f"TrainSettings.max_minutes must be > 0 or None, got {self.max_minutes}")
         if not 0 < self.truncation_psi <= 1.5:
