@@ -14,6 +14,10 @@ def main(argv=None) -> int:
     sub.add_parser("train", help="train a default generator (auto-decoder) for a category", add_help=False)
     sub.add_parser("sample", help="write a generated mesh (.usdc/.usda/.obj/.glb/.ply) or a contact sheet (.png)",
                    add_help=False)
+    sub.add_parser("edit", help="drag handles to targets (ToW3D or the Drag3D baseline); writes a USD timeline",
+                   add_help=False)
+    sub.add_parser("usd-info", help="summarise an edit's USD timeline; render a filmstrip of its frames",
+                   add_help=False)
     if not argv or argv[0] in ("-h", "--help"):
         parser.print_help()
         return 0 if argv else 2
@@ -26,8 +30,17 @@ def main(argv=None) -> int:
         return train_main(rest)
     if cmd == "sample":
         return sample_main(rest)
+    if cmd == "edit":
+        from .edit_cli import edit_main
+
+        return edit_main(rest)
+    if cmd == "usd-info":
+        from .timeline import usd_info_main
+
+        return usd_info_main(rest)
     parser.print_usage(sys.stderr)
-    print(f"tow3d: error: unknown command {cmd!r} (choose from: profile, train, sample)", file=sys.stderr)
+    print(f"tow3d: error: unknown command {cmd!r} (choose from: profile, train, sample, edit, usd-info)",
+          file=sys.stderr)
     return 2
 
 

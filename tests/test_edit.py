@@ -1,0 +1,260 @@
+"""The edit engine on a shipped default model (CPU): drags move handles, the shove losses behave, undo is exact,
+bad input is refused with clear errors."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, config_for_method)
+from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
+from tow3d_warp.models import load_default
+
+FAST = dict(n_views=2, view_resolution=64, n_structure=64, arap_iterations=4)
+
+
+@pytest.fixture(scope="module")
+def chair():
+    return load_default("chair")
+
+
+def _top_handle(session):
+    v = session.mesh.verts
+    h = v[v[:, 1].argmax()]
+    return h, h + torch.tensor([0.0, 0.05, 0.0])
+
+
+def _run(session, config):
+    return list(session.run(config))
+
+
+# ----------------------------------------------------------------------------------------------- geometry helpers
+
+
+def test_closest_points_match_trimesh():
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.5, 0.5, (40, 3))
+    ref_pt, ref_d, _ = trimesh.proximity.closest_point(mesh, pts)
+    pt, d, f = closest_points_on_mesh(torch.tensor(pts), torch.tensor(mesh.vertices), torch.tensor(mesh.faces))
+    np.testing.assert_allclose(d.numpy(), ref_d, atol=1e-9)
+    np.testing.assert_allclose(pt.numpy(), ref_pt, atol=1e-9)
+    # the reported face holds the point
+    tri = mesh.triangles[f.numpy()]
+    bary = trimesh.triangles.points_to_barycentric(tri, pt.numpy())
+    assert (bary > -1e-9).all()
+
+
+def test_nearest_vertices_and_fps():
+    rng = np.random.default_rng(1)
+    v = torch.tensor(rng.normal(size=(500, 3)))
+    q = torch.tensor(rng.normal(size=(30, 3)))
+    idx, dist = nearest_vertices(q, v)
+    ref = np.linalg.norm(q.numpy()[:, None] - v.numpy()[None], axis=-1)
+    np.testing.assert_array_equal(idx.numpy(), ref.argmin(1))
+    np.testing.assert_allclose(dist.numpy(), ref.min(1), atol=1e-12)
+    sel = farthest_point_sampling(v, 20)
+    # greedy definition, recomputed independently
+    chosen = [0]
+    dmin = np.linalg.norm(v.numpy() - v.numpy()[0], axis=1)
+    for _ in range(19):
+        nxt = int(dmin.argmax())
+        chosen.append(nxt)
+        dmin = np.minimum(dmin, np.linalg.norm(v.numpy() - v.numpy()[nxt], axis=1))
+    assert sel.tolist() == chosen
+
+
+def test_lattice_offsets():
+    o = lattice_offsets(2, 0.5)
+    assert o.shape == (125, 3) and o[0].abs().sum() == 0
+    assert torch.unique(o, dim=0).shape[0] == 125 and o.abs().max() == 1.0
+
+
+# ----------------------------------------------------------------------------------------------- config
+
+
+def test_config_defaults_and_methods():
+    c = EditConfig()
+    assert (c.lr, c.k_neighbors, c.n_views, c.stop_distance, c.method) == (2e-3, 5, 6, 1e-3, "tow3d")
+    assert config_for_method("drag3d").method == "drag3d"
+    assert (config_for_method("structure-only").structure, config_for_method("structure-only").semantic) == (True, False)
+    assert config_for_method("semantic-only").method == "semantic-only"
+    keep = KeepRegion.sphere((0, 0.1, 0), 0.1)
+    c2 = config_for_method("drag3d", max_iters=7, keep=keep, rows=(2, 10))
+    back = EditConfig.from_dict(c2.to_dict())
+    assert back == c2
+
+
+def test_config_errors():
+    with pytest.raises(EditError, match=r"^EditConfig.lr must be a positive number, got -1.0$"):
+        EditConfig(lr=-1.0)
+    with pytest.raises(EditError, match=r"^EditConfig.max_iters must be a non-negative integer, got 2.5$"):
+        EditConfig(max_iters=2.5)
+    with pytest.raises(EditError, match=r"^unknown method 'dragan' \(choose from tow3d, drag3d, structure-only, "
+                                        r"semantic-only\)$"):
+        config_for_method("dragan")
+    with pytest.raises(EditError, match=r"^unknown EditConfig field\(s\): bogus$"):
+        EditConfig.from_dict({"bogus": 1})
+    with pytest.raises(EditError, match=r"^keep region size must be positive, got \(0.0, 0.0, 0.0\)$"):
+        KeepRegion.sphere((0, 0, 0), 0.0)
+    with pytest.raises(EditError, match="method 'drag3d' has structure=False, but the config says structure=True"):
+        config_for_method("drag3d", structure=True)
+
+
+# ----------------------------------------------------------------------------------------------- input checks
+
+
+def test_bad_drag_inputs(chair):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    with pytest.raises(EditError, match=r"^handles\[0\] is not finite: \[nan, 0.0, 0.0\]$"):
+        s.set_drag([[math.nan, 0.0, 0.0]], [[0.0, 0.0, 0.0]])
+    with pytest.raises(EditError, match=r"^2 handles but 1 targets: give one target per handle$"):
+        s.set_drag(torch.stack([h, h]), t[None])
+    with pytest.raises(EditError, match=r"^handles must be \(n, 3\) with n >= 1, got shape \(1, 2\)$"):
+        s.set_drag([[0.0, 0.0]], [[0.0, 0.0, 0.0]])
+    with pytest.raises(EditError, match=r"^target 0 at \(0.0000, 0.9000, 0.0000\) lies outside the generator's "
+                                        r"volume \[\(-0.5000, -0.5000, -0.5000\), \(0.5000, 0.5000, 0.5000\)\]$"):
+        s.set_drag(h[None], [[0.0, 0.9, 0.0]])
+    far = h + torch.tensor([0.0, 0.2, 0.0])
+    with pytest.raises(EditError, match=r"^handle 0 at \(.*\) is 0\.\d{4} from the surface \(snap tolerance 0.03\); "
+                                        r"pick a point on the mesh$"):
+        s.set_drag(far[None], t[None])
+    assert s.handles is None and not s.can_undo  # nothing changed
+    with pytest.raises(EditError, match=r"^no drag set: call set_drag\(handles, targets\) first$"):
+        next(s.run(EditConfig()))
+    with pytest.raises(EditError, match=r"^seed must be a non-negative integer, got -1$"):
+        EditSession(chair, seed=-1)
+    with pytest.raises(EditError, match=r"^give exactly one of seed= or ws=$"):
+        EditSession(chair)
+    wg, wt = chair.ws(0)
+    with pytest.raises(EditError, match=r"^ws_geo contains NaN or infinite values$"):
+        EditSession(chair, ws=(wg * math.nan, wt))
+
+
+def test_snap_reports_distance(chair):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    off = h + torch.tensor([0.0, 0.01, 0.0])
+    snap = s.set_drag(off[None], t[None])
+    m = s.mesh
+    ref = trimesh.Trimesh(m.verts.numpy(), m.faces.numpy(), process=False)
+    _, ref_d, _ = trimesh.proximity.closest_point(ref, off[None].numpy())
+    assert snap.distances[0].item() == pytest.approx(ref_d[0], abs=1e-6)
+    assert torch.allclose(s.handles, snap.snapped)
+
+
+# ----------------------------------------------------------------------------------------------- the engine
+
+
+def test_tracking_is_identity_on_unchanged_shape(chair):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    drag = s._drag
+    with torch.no_grad():
+        planes = s.generator.synthesize(s._ws_geo, None).geo
+        tracked = s._track_handles(drag, s._ws_geo, planes, EditConfig())
+    assert torch.equal(tracked, drag.handles0)
+
+
+@pytest.mark.parametrize("method", ["drag3d", "tow3d"])
+def test_handle_distance_falls(chair, method):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    states = _run(s, config_for_method(method, max_iters=6, **FAST))
+    assert [st.iteration for st in states] == list(range(7))
+    assert states[-1].stop_reason == "max_iters"
+    d = [st.max_distance for st in states]
+    assert d[0] == pytest.approx(0.05, abs=1e-6)
+    assert d[-1] < d[0] - 0.003, d
+    # the mesh follows: the highest vertex rises
+    assert states[-1].mesh.verts[:, 1].max() > states[0].mesh.verts[:, 1].max() + 0.002
+    assert states[0].losses["motion"] == 0.0 and states[1].losses["motion"] > 0.0
+
+
+def test_shove_losses_zero_at_start_and_respond(chair):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    states = _run(s, config_for_method("tow3d", max_iters=3, **FAST))
+    l0 = states[0].losses
+    assert l0["structure"] < 1e-6 and l0["semantic"] < 1e-5, l0
+    assert states[-1].losses["structure"] > 1e-4 and states[-1].losses["semantic"] > 1e-4
+    # the structure points were tracked (graph = structure points + the handle, constrained to the handle the
+    # iteration's shove step used: the one tracked at the end of the previous iteration)
+    assert states[-1].structure.shape == (FAST["n_structure"] + 1, 3)
+    assert torch.allclose(states[-1].structure[-1], states[-2].handles[0], atol=1e-3)
+    # baseline: modules off, their losses stay 0
+    s.undo()
+    s.set_drag(h[None], t[None])
+    base = _run(s, config_for_method("drag3d", max_iters=2))
+    assert all(st.losses["structure"] == 0.0 and st.losses["semantic"] == 0.0 for st in base)
+
+
+def test_undo_restores_latent_exactly(chair):
+    s = EditSession(chair, seed=5)
+    ws0 = s.ws
+    v = s.mesh.verts
+    h = v[v[:, 0].argmax()]
+    s.set_drag(h[None], (h + torch.tensor([0.04, 0.0, 0.0]))[None])
+    _run(s, config_for_method("drag3d", max_iters=3))
+    ws1 = s.ws
+    assert not torch.equal(ws1[0], ws0[0])
+    # a second drag from the edited shape, then two undos
+    s.commit()
+    v = s.mesh.verts
+    h2 = v[v[:, 1].argmax()]
+    s.set_drag(h2[None], (h2 + torch.tensor([0.0, 0.03, 0.0]))[None])
+    _run(s, config_for_method("drag3d", max_iters=2))
+    assert s.undo() and torch.equal(s.ws[0], ws1[0]) and torch.equal(s.ws[1], ws1[1])
+    assert s.undo() and torch.equal(s.ws[0], ws0[0]) and torch.equal(s.ws[1], ws0[1])
+    assert not s.undo()
+    assert torch.equal(s.mesh.verts, load_default("chair").mesh(5).verts)
+
+
+def test_stop_keeps_state(chair):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    seen = []
+    for st in s.run(config_for_method("drag3d", max_iters=50)):
+        seen.append(st)
+        if st.iteration == 2:
+            s.stop()
+    assert seen[-1].iteration == 3 and seen[-1].stop_reason == "stopped"
+    assert torch.equal(s.mesh.verts, seen[-1].mesh.verts)
+    # continuing the same drag resumes from there
+    more = list(s.run(config_for_method("drag3d", max_iters=1)))
+    assert [st.iteration for st in more] == [3, 4]
+
+
+def test_reaching_the_target_stops(chair):
+    s = EditSession(chair, seed=3)
+    h, _ = _top_handle(s)
+    s.set_drag(h[None], (h + torch.tensor([0.0, 0.0005, 0.0]))[None])
+    states = _run(s, config_for_method("drag3d", max_iters=10))
+    assert len(states) == 1 and states[0].stop_reason == "reached"
+
+
+def test_keep_region_holds_features(chair):
+    def run(keep):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        cfg = config_for_method("drag3d", max_iters=5, lr=5e-3, keep=keep)
+        _run(s, cfg)
+        region = KeepRegion.box((0.0, -0.3, 0.0), (0.25, 0.2, 0.25))
+        pts = region.lattice(0.02)
+        g = s.generator
+        with torch.no_grad():
+            f0 = g.sample_features(s._drag.planes0, pts)[0]
+            f1 = g.sample_features(g.synthesize(s._ws_geo, None).geo, pts)[0]
+        return (f1 - f0).abs().mean().item()
+
+    free = run(None)
+    held = run(KeepRegion.box((0.0, -0.3, 0.0), (0.25, 0.2, 0.25)))
+    assert held < 0.5 * free, (held, free)

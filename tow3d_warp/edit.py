@@ -1,0 +1,861 @@
+"""The ToW3D edit engine: point-based dragging of a generated mesh by optimising its latent code.
+
+One engine runs the paper's four variants (ToW3D.tex §3, Table 3):
+
+    (a) Drag3D baseline   EditConfig(structure=False, semantic=False)
+    (b) structure only    EditConfig(structure=True,  semantic=False)
+    (c) semantic only     EditConfig(structure=False, semantic=True)
+    (d) ToW3D             EditConfig(structure=True,  semantic=True)    (the default)
+
+Each iteration:
+
+1. **Drag locally.** Motion supervision: for every handle ``p_i`` a lattice patch ``q`` of geometry tri-plane
+   sample points is pulled one small step ``d_i`` toward the target, ``L_motion = mean |F(q).detach() -
+   F(q + d_i)|_1``; one Adam step on the optimised latent rows. (A keep-region adds ``w_keep * mean |F(k) -
+   F_0(k)|_1`` over lattice points ``k`` inside it, as DragGAN's mask.)
+2. **Shove globally** (when structure or semantic is on), on the mesh after step 1:
+   * structure adaption: the ``m`` structure points (farthest-point samples of the drag's initial mesh
+     vertices, plus the handles) are tracked on the new mesh by the ARAP solver of ``tow3d_warp.ops`` with the
+     tracked handles as constraints and a data term pulling every point to its nearest vertex of the new mesh;
+     ``L_geo = mean |PF_0(s_i) - PF(s'_i)|_1`` over patched features (a 3^3 lattice of tri-plane samples);
+   * semantic preservation: the new mesh, coloured by the texture field, is rendered from ``n_views`` orbit
+     views with the Warp rasterizer, embedded by an image encoder, and ``L_sem = sum_v (1 - cos(e_v, e0_v))``;
+   * one Adam step (its own optimiser) on ``w_geo L_geo + w_sem L_sem``.
+3. **Track** the handles on the updated shape: nearest neighbour, in geometry tri-plane feature space, to each
+   handle's INITIAL feature among lattice points within ``search_radius`` of the current handle that lie near
+   the current surface (|sdf| <= ``surface_band``), refined on a 4x finer lattice.
+
+The choices the paper leaves open (data term, patch, rows, weights, the two optimisers) are explained with
+measurements in docs/METHOD.md.
+
+    session = EditSession(load_default("chair"), seed=3)
+    session.set_drag(handles=[[0.0, 0.38, -0.2]], targets=[[0.0, 0.45, -0.25]])
+    for state in session.run(EditConfig()):
+        print(state.iteration, state.distances.max())
+    session.undo()        # back to before that drag, exactly
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import torch
+
+from .generator import GET3DGenerator, GeneratedMesh
+from .generator.network import TriPlanes
+from .geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
+
+__all__ = ["EditConfig", "KeepRegion", "EditSession", "IterationState", "SnapResult", "EditError", "METHODS",
+           "config_for_method"]
+
+METHODS = ("tow3d", "drag3d", "structure-only", "semantic-only")
+
+
+class EditError(ValueError):
+    """Bad edit input (handles, targets, regions, configs), with a message naming the problem."""
+
+
+# --------------------------------------------------------------------------------------------------------------
+# configuration
+
+
+def _as_vec3(name: str, value) -> tuple[float, float, float]:
+    try:
+        t = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise EditError(f"{name} must be three numbers, got {value!r}") from None
+    if len(t) != 3:
+        raise EditError(f"{name} must be three numbers, got {len(t)}")
+    if not all(math.isfinite(v) for v in t):
+        raise EditError(f"{name} must be finite, got {t}")
+    return t
+
+
+@dataclass(frozen=True)
+class KeepRegion:
+    """A region whose geometry features are held at their values before the drag (DragGAN's mask).
+
+    ``KeepRegion.box(center, half_extent)`` (axis-aligned) or ``KeepRegion.sphere(center, radius)``, in the
+    generator's (tet-space) coordinates.
+    """
+
+    kind: str
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]  # box half extents, or (r, r, r) for a sphere
+
+    def __post_init__(self):
+        if self.kind not in ("box", "sphere"):
+            raise EditError(f"keep region kind must be 'box' or 'sphere', got {self.kind!r}")
+        object.__setattr__(self, "center", _as_vec3("keep region center", self.center))
+        object.__setattr__(self, "size", _as_vec3("keep region size", self.size))
+        if min(self.size) <= 0:
+            raise EditError(f"keep region size must be positive, got {self.size}")
+
+    @classmethod
+    def box(cls, center, half_extent) -> "KeepRegion":
+        he = half_extent if hasattr(half_extent, "__len__") else (half_extent,) * 3
+        return cls("box", center, he)
+
+    @classmethod
+    def sphere(cls, center, radius) -> "KeepRegion":
+        return cls("sphere", center, (float(radius),) * 3)
+
+    def contains(self, points: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: which points (N, 3) lie inside."""
+        c = torch.tensor(self.center, dtype=points.dtype, device=points.device)
+        s = torch.tensor(self.size, dtype=points.dtype, device=points.device)
+        if self.kind == "box":
+            return ((points - c).abs() <= s).all(-1)
+        return ((points - c) ** 2).sum(-1) <= s[0] ** 2
+
+    def lattice(self, spacing: float, *, dtype=torch.float32, device=None) -> torch.Tensor:
+        """Regular sample points inside the region, (N, 3)."""
+        c = torch.tensor(self.center, dtype=dtype, device=device)
+        s = torch.tensor(self.size, dtype=dtype, device=device)
+        axes = [torch.arange(-float(h), float(h) + 1e-9, spacing, dtype=dtype, device=device) for h in self.size]
+        g = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) + c
+        if self.kind == "sphere":
+            g = g[((g - c) ** 2).sum(-1) <= s[0] ** 2]
+        return g
+
+    def to_dict(self) -> dict:
+        if self.kind == "sphere":
+            return {"kind": "sphere", "center": list(self.center), "radius": self.size[0]}
+        return {"kind": "box", "center": list(self.center), "half_extent": list(self.size)}
+
+    @classmethod
+    def from_dict(cls, d) -> "KeepRegion":
+        if not isinstance(d, dict) or "kind" not in d:
+            raise EditError(f"keep region must be a dict with 'kind', got {d!r}")
+        if d["kind"] == "sphere":
+            if set(d) != {"kind", "center", "radius"}:
+                raise EditError(f"a sphere keep region has keys kind, center, radius; got {sorted(d)}")
+            return cls.sphere(d["center"], d["radius"])
+        if d["kind"] == "box":
+            if set(d) != {"kind", "center", "half_extent"}:
+                raise EditError(f"a box keep region has keys kind, center, half_extent; got {sorted(d)}")
+            return cls.box(d["center"], d["half_extent"])
+        raise EditError(f"keep region kind must be 'box' or 'sphere', got {d['kind']!r}")
+
+
+@dataclass(frozen=True)
+class EditConfig:
+    """Every hyperparameter of an edit. Lengths are in the generator's coordinates (the tet grid spans
+    [-0.5, 0.5]^3 for the default models; one tri-plane texel of a 64^2 plane is 1/64 = 0.0156).
+
+    Optimisation
+        lr: Adam learning rate of the drag step (the paper's 2e-3).
+        shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
+        rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
+            freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
+        max_iters: iteration limit of one run.
+        stop_distance: the run stops once every tracked handle is this close to its target (paper: 1e-3).
+    Drag locally
+        step_size: length of the motion-supervision step d_i (shortened to the remaining distance).
+        patch_radius, patch_spacing: the (2 r1 + 1)^3 lattice around each handle (r1, spacing).
+        search_radius, search_step: the tracking window r2 and its coarse lattice step (refined 4x finer).
+        surface_band: tracking candidates must have |sdf| <= this (on or near the current surface).
+        snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
+    Shove globally
+        structure, semantic: the two modules (both off = the Drag3D baseline).
+        n_structure: m, farthest-point structure points from the drag's initial mesh vertices.
+        k_neighbors: the kNN graph of the structure points (paper: 5).
+        structure_patch_radius, structure_patch_spacing: the patched feature PF (a 3^3 lattice by default).
+        arap_rounds, arap_iterations, data_weight: structure tracking = ``arap_rounds`` x (project onto the
+            new mesh, ``arap_iterations`` local-global ARAP steps with data weight ``data_weight``).
+        n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
+        encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
+        w_motion, w_geo, w_sem, w_keep: loss weights.
+        keep: optional KeepRegion.
+        seed: seeds the farthest-point start.
+    """
+
+    lr: float = 2e-3
+    shove_lr: float = 2e-3
+    rows: tuple = (4, None)
+    max_iters: int = 200
+    stop_distance: float = 1e-3
+    step_size: float = 0.01
+    patch_radius: int = 2
+    patch_spacing: float = 0.004
+    search_radius: float = 0.03
+    search_step: float = 0.004
+    surface_band: float = 0.01
+    snap_tolerance: float = 0.03
+    structure: bool = True
+    semantic: bool = True
+    n_structure: int = 256
+    k_neighbors: int = 5
+    structure_patch_radius: int = 1
+    structure_patch_spacing: float = 0.0156
+    arap_rounds: int = 2
+    arap_iterations: int = 8
+    data_weight: float = 1.0
+    n_views: int = 6
+    view_resolution: int = 128
+    view_radius: float = 1.6
+    view_elevation: float = 20.0
+    encoder: str = "efficientnet-lite0"
+    w_motion: float = 1.0
+    w_geo: float = 1.0
+    w_sem: float = 1.0
+    w_keep: float = 20.0
+    keep: KeepRegion | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        def pos(name, integer=False, allow_zero=False):
+            v = getattr(self, name)
+            ok_type = (isinstance(v, int) and not isinstance(v, bool)) if integer else (
+                isinstance(v, (int, float)) and not isinstance(v, bool))
+            if not ok_type or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+                kind = "integer" if integer else "number"
+                raise EditError(f"EditConfig.{name} must be a {'non-negative' if allow_zero else 'positive'} "
+                                f"{kind}, got {v!r}")
+
+        for name in ("lr", "shove_lr", "step_size", "patch_spacing", "search_radius", "search_step",
+                     "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius"):
+            pos(name)
+        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep"):
+            pos(name, allow_zero=True)
+        for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations"):
+            pos(name, integer=True, allow_zero=True)
+        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution"):
+            pos(name, integer=True)
+        if self.search_step > self.search_radius:
+            raise EditError(f"EditConfig.search_step ({self.search_step}) must not exceed search_radius "
+                            f"({self.search_radius})")
+        if self.view_resolution < 16:
+            raise EditError(f"EditConfig.view_resolution must be >= 16, got {self.view_resolution}")
+        rows = tuple(self.rows) if isinstance(self.rows, (tuple, list)) else None
+        if rows is None or len(rows) != 2 or not isinstance(rows[0], int) or isinstance(rows[0], bool) or (
+                rows[1] is not None and (not isinstance(rows[1], int) or isinstance(rows[1], bool))):
+            raise EditError(f"EditConfig.rows must be (start, stop) with int start and int-or-None stop, "
+                            f"got {self.rows!r}")
+        object.__setattr__(self, "rows", rows)
+        if not isinstance(self.structure, bool) or not isinstance(self.semantic, bool):
+            raise EditError("EditConfig.structure and EditConfig.semantic must be bools")
+        if self.keep is not None and not isinstance(self.keep, KeepRegion):
+            if isinstance(self.keep, dict):
+                object.__setattr__(self, "keep", KeepRegion.from_dict(self.keep))
+            else:
+                raise EditError(f"EditConfig.keep must be a KeepRegion or None, got {type(self.keep).__name__}")
+
+    @property
+    def method(self) -> str:
+        """The paper's name for this variant: tow3d, drag3d, structure-only or semantic-only."""
+        return {(True, True): "tow3d", (False, False): "drag3d", (True, False): "structure-only",
+                (False, True): "semantic-only"}[(self.structure, self.semantic)]
+
+    def replace(self, **changes) -> "EditConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, KeepRegion):
+                v = v.to_dict()
+            elif isinstance(v, tuple):
+                v = list(v)
+            d[f.name] = v
+        d["method"] = self.method
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EditConfig":
+        if not isinstance(d, dict):
+            raise EditError(f"an edit config must be a JSON object, got {type(d).__name__}")
+        d = dict(d)
+        method = d.pop("method", None)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise EditError(f"unknown EditConfig field(s): {', '.join(unknown)}")
+        if "rows" in d and isinstance(d["rows"], list):
+            d["rows"] = tuple(d["rows"])
+        if method is not None:
+            return config_for_method(method, **d)
+        return cls(**d)
+
+
+def config_for_method(method: str, **overrides) -> EditConfig:
+    """EditConfig of a named variant: "tow3d", "drag3d", "structure-only" or "semantic-only"."""
+    flags = {"tow3d": (True, True), "drag3d": (False, False), "structure-only": (True, False),
+             "semantic-only": (False, True)}
+    if method not in flags:
+        raise EditError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+    structure, semantic = flags[method]
+    for key, want in (("structure", structure), ("semantic", semantic)):
+        if key in overrides and overrides[key] != want:
+            raise EditError(f"method {method!r} has {key}={want}, but the config says {key}={overrides[key]}")
+    overrides.update(structure=structure, semantic=semantic)
+    return EditConfig(**overrides)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# results
+
+
+@dataclass(frozen=True)
+class SnapResult:
+    """Handles as given, as snapped onto the surface, and the snap distances (n,)."""
+
+    given: torch.Tensor
+    snapped: torch.Tensor
+    distances: torch.Tensor
+
+
+@dataclass(frozen=True)
+class IterationState:
+    """The shape after one iteration (iteration 0 = before any step).
+
+    handles: (n, 3) tracked handle positions; targets: (n, 3); distances: (n,) |handle - target|;
+    losses: {"motion", "keep", "structure", "semantic", "total"} as evaluated in this iteration (structure and
+    semantic are measured on the shape before this iteration's shove step; 0 when the module is off);
+    mesh: the current GeneratedMesh (detached); structure: (m, 3) tracked structure points or None;
+    time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped".
+    """
+
+    iteration: int
+    handles: torch.Tensor
+    targets: torch.Tensor
+    distances: torch.Tensor
+    losses: dict
+    mesh: GeneratedMesh
+    structure: torch.Tensor | None
+    time_s: float
+    stop_reason: str | None = None
+
+    @property
+    def max_distance(self) -> float:
+        return float(self.distances.max()) if self.distances.numel() else 0.0
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the session
+
+
+@dataclass
+class _Drag:
+    """Everything fixed at the start of one drag."""
+
+    targets: torch.Tensor
+    handles0: torch.Tensor
+    snap: SnapResult
+    ws_geo0: torch.Tensor
+    ws_tex0: torch.Tensor
+    mesh0: GeneratedMesh
+    planes0: torch.Tensor
+    feat0: torch.Tensor  # (n, C) initial handle features
+    handles: torch.Tensor  # current tracked handles
+    structure0: torch.Tensor | None = None
+    structure: torch.Tensor | None = None
+    graph: torch.Tensor | None = None
+    pf0: torch.Tensor | None = None
+    emb0: torch.Tensor | None = None
+    keep_points: torch.Tensor | None = None
+    keep_feat0: torch.Tensor | None = None
+    iterations: int = 0
+    setup: dict = field(default_factory=dict)
+
+
+def _generator_of(model) -> tuple[GET3DGenerator, object]:
+    if isinstance(model, GET3DGenerator):
+        return model, None
+    gen = getattr(model, "generator", None)
+    if isinstance(gen, GET3DGenerator):
+        return gen, model
+    raise EditError(f"EditSession needs a GET3DGenerator or a TrainedModel, got {type(model).__name__}")
+
+
+class EditSession:
+    """An interactive edit of one generated shape.
+
+    Args:
+        model: a :class:`~tow3d_warp.models.TrainedModel` (``load_default("chair")``) or a GET3DGenerator.
+        seed: a non-negative integer seed (the model's truncation psi applies), or
+        ws: ``(ws_geo, ws_tex)`` to start from (e.g. a latent fit); exactly one of ``seed``/``ws``.
+        truncation_psi: overrides the model's psi for ``seed``.
+        encoder: an ImageEncoder for the semantic loss (loaded lazily by name from the config otherwise).
+
+    The device is the generator's. ``set_drag`` -> ``run`` (yields IterationState) -> ``set_drag`` again for a
+    new drag from the edited shape; ``undo`` restores the latent from before the last drag exactly.
+    """
+
+    def __init__(self, model, seed: int | None = None, *, ws=None, truncation_psi: float | None = None,
+                 encoder=None):
+        self.generator, self.model = _generator_of(model)
+        if (seed is None) == (ws is None):
+            raise EditError("give exactly one of seed= or ws=")
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise EditError(f"seed must be a non-negative integer, got {seed!r}")
+            if self.model is None:
+                raise EditError("seed= needs a TrainedModel (a bare generator has no seed convention); pass ws=")
+            ws = self.model.ws(seed, truncation_psi)
+        ws_geo, ws_tex = self._check_ws(ws)
+        self.seed = seed
+        self._ws_geo = ws_geo
+        self._ws_tex = ws_tex
+        self._undo: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self._drag: _Drag | None = None
+        self._stop = False
+        self._encoder = encoder
+        self._mesh_cache: GeneratedMesh | None = None
+        self.timings: dict[str, float] | None = None  # set to {} to collect per-phase seconds (profile_edit.py)
+        self.generator.ensure_tet_grid()
+
+    # ---------------------------------------------------------------------------------------------- state
+
+    @property
+    def device(self) -> torch.device:
+        return self._ws_geo.device
+
+    @property
+    def ws(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Copies of the current (ws_geo, ws_tex)."""
+        return self._ws_geo.clone(), self._ws_tex.clone()
+
+    @property
+    def mesh(self) -> GeneratedMesh:
+        """The current mesh (no gradients)."""
+        if self._mesh_cache is None:
+            with torch.no_grad():
+                self._mesh_cache = self.generator.mesh(self._ws_geo, self._ws_tex)
+        return self._mesh_cache
+
+    @property
+    def handles(self) -> torch.Tensor | None:
+        return None if self._drag is None else self._drag.handles.clone()
+
+    @property
+    def targets(self) -> torch.Tensor | None:
+        return None if self._drag is None else self._drag.targets.clone()
+
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo, hi) of the generator's volume (the tet grid's bounding box)."""
+        v = self.generator.tet_verts
+        return v.min(0).values.to(self.device), v.max(0).values.to(self.device)
+
+    def _check_ws(self, ws):
+        cfg = self.generator.config
+        try:
+            ws_geo, ws_tex = ws
+        except (TypeError, ValueError):
+            raise EditError("ws must be a pair (ws_geo, ws_tex)") from None
+        out = []
+        for name, t, rows in (("ws_geo", ws_geo, cfg.num_ws_geo), ("ws_tex", ws_tex, cfg.num_ws_tex)):
+            if not isinstance(t, torch.Tensor):
+                raise EditError(f"{name} must be a torch tensor, got {type(t).__name__}")
+            if t.dim() == 2:
+                t = t.unsqueeze(0)
+            if tuple(t.shape) != (1, rows, cfg.w_dim):
+                raise EditError(f"{name} must have shape (1, {rows}, {cfg.w_dim}), got {tuple(t.shape)}")
+            if not torch.isfinite(t).all():
+                raise EditError(f"{name} contains NaN or infinite values")
+            out.append(t.detach().to(torch.float32).clone())
+        return out
+
+    def _check_points(self, name: str, pts) -> torch.Tensor:
+        t = torch.as_tensor(pts, dtype=torch.float32) if not isinstance(pts, torch.Tensor) else pts
+        t = t.detach().to(device=self.device, dtype=torch.float32)
+        if t.dim() == 1 and t.shape[0] == 3:
+            t = t.unsqueeze(0)
+        if t.dim() != 2 or t.shape[1] != 3 or t.shape[0] == 0:
+            raise EditError(f"{name} must be (n, 3) with n >= 1, got shape {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            bad = int((~torch.isfinite(t)).any(1).nonzero()[0])
+            raise EditError(f"{name}[{bad}] is not finite: {t[bad].tolist()}")
+        return t
+
+    @contextlib.contextmanager
+    def _phase(self, name: str):
+        """Accumulate wall time of a phase into ``self.timings`` (synchronising CUDA) when profiling is on."""
+        if self.timings is None:
+            yield
+            return
+        sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
+        sync()
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            sync()
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t
+
+    # ---------------------------------------------------------------------------------------------- drags
+
+    def set_drag(self, handles, targets, *, snap_tolerance: float | None = None) -> SnapResult:
+        """Start a new drag from the current shape: handles (n, 3) are snapped onto the current surface,
+        targets (n, 3) must lie inside the generator's volume. Returns the SnapResult (snap distances).
+
+        Raises EditError (and changes nothing) for NaN, mismatched counts, a handle farther than
+        ``snap_tolerance`` (default EditConfig().snap_tolerance) from the surface, or a target outside the volume.
+        """
+        h = self._check_points("handles", handles)
+        t = self._check_points("targets", targets)
+        if h.shape[0] != t.shape[0]:
+            raise EditError(f"{h.shape[0]} handles but {t.shape[0]} targets: give one target per handle")
+        tol = EditConfig().snap_tolerance if snap_tolerance is None else float(snap_tolerance)
+        lo, hi = self.bounds()
+        for i in range(t.shape[0]):
+            if (t[i] < lo).any() or (t[i] > hi).any():
+                raise EditError(f"target {i} at {_fmt(t[i])} lies outside the generator's volume "
+                                f"[{_fmt(lo)}, {_fmt(hi)}]")
+        mesh = self.mesh
+        if mesh.faces.shape[0] == 0:
+            raise EditError("the current shape is empty: there is no surface to put handles on")
+        snapped, dist, _ = closest_points_on_mesh(h, mesh.verts, mesh.faces)
+        for i in range(h.shape[0]):
+            if float(dist[i]) > tol:
+                raise EditError(f"handle {i} at {_fmt(h[i])} is {float(dist[i]):.4f} from the surface "
+                                f"(snap tolerance {tol:g}); pick a point on the mesh")
+        snap = SnapResult(h, snapped, dist)
+        self._drag = self._begin(snapped, t, snap)
+        return snap
+
+    def _begin(self, handles: torch.Tensor, targets: torch.Tensor, snap: SnapResult) -> _Drag:
+        g = self.generator
+        with torch.no_grad():
+            planes0 = g.synthesize(self._ws_geo, None).geo
+            feat0 = g.sample_features(planes0, handles)[0]
+        drag = _Drag(targets=targets, handles0=handles.clone(), snap=snap, ws_geo0=self._ws_geo.clone(),
+                     ws_tex0=self._ws_tex.clone(), mesh0=self.mesh, planes0=planes0, feat0=feat0,
+                     handles=handles.clone())
+        self._undo.append((self._ws_geo.clone(), self._ws_tex.clone()))
+        return drag
+
+    def commit(self) -> None:
+        """Accept the current shape: the drag ends (handles and targets are cleared); the next ``set_drag``
+        starts from here. Undo still goes back to before the last drag."""
+        self._drag = None
+
+    def undo(self) -> bool:
+        """Restore the latent from before the last drag (exactly) and end that drag. False if nothing to undo."""
+        if not self._undo:
+            return False
+        self._ws_geo, self._ws_tex = self._undo.pop()
+        self._mesh_cache = None
+        self._drag = None
+        return True
+
+    def stop(self) -> None:
+        """Ask a running ``run`` to stop after the current iteration (safe from another thread)."""
+        self._stop = True
+
+    # ---------------------------------------------------------------------------------------------- the loop
+
+    def _encoder_for(self, config: EditConfig):
+        if self._encoder is None or getattr(self._encoder, "name", None) != config.encoder:
+            from .encoders import load_encoder
+
+            self._encoder = load_encoder(config.encoder, device=self.device)
+        return self._encoder
+
+    def _rows(self, config: EditConfig) -> tuple[int, int]:
+        n = self.generator.config.num_ws_geo
+        start, stop = config.rows
+        stop = n if stop is None else stop
+        if not (0 <= start < stop <= n):
+            raise EditError(f"EditConfig.rows {config.rows} must select rows within [0, {n}) of ws_geo")
+        return start, stop
+
+    def run(self, config: EditConfig | None = None) -> Iterator[IterationState]:
+        """Optimise the current drag; yields the state of iteration 0 (the shape as it is) and then one state per
+        iteration until every handle is within ``stop_distance`` of its target, ``max_iters`` iterations have
+        run in this call, or :meth:`stop` is called (or the caller stops iterating). The last state has a
+        ``stop_reason``. The session keeps the latent of the last finished iteration."""
+        config = EditConfig() if config is None else config
+        if not isinstance(config, EditConfig):
+            raise EditError(f"run() takes an EditConfig, got {type(config).__name__}")
+        if self._drag is None:
+            raise EditError("no drag set: call set_drag(handles, targets) first")
+        start, stop = self._rows(config)
+        drag = self._drag
+        encoder = self._encoder_for(config) if config.semantic else None
+        self._stop = False
+        t0 = time.perf_counter()
+        self._prepare(drag, config, encoder)
+
+        g = self.generator
+        dev = self.device
+        param = self._ws_geo[:, start:stop].clone().requires_grad_(True)
+        prefix, suffix = self._ws_geo[:, :start], self._ws_geo[:, stop:]
+        opt = torch.optim.Adam([param], lr=config.lr)
+        opt_shove = torch.optim.Adam([param], lr=config.shove_lr) if (config.structure or config.semantic) else None
+
+        def ws_geo_now():
+            return torch.cat([prefix, param, suffix], 1)
+
+        patch = lattice_offsets(config.patch_radius, config.patch_spacing, device=dev)
+        zero = {"motion": 0.0, "keep": 0.0, "structure": 0.0, "semantic": 0.0}
+
+        # iteration 0: the shape as it is, with the shove losses measured on it
+        losses0 = dict(zero)
+        if config.structure or config.semantic:
+            with torch.no_grad():
+                ws_geo = ws_geo_now()
+                planes = g.synthesize(ws_geo, self._ws_tex)
+                mesh = g.mesh(ws_geo, self._ws_tex, planes)
+                if config.structure:
+                    drag.structure = self._track_structure(drag, mesh, config)
+                    losses0["structure"] = float(self._structure_loss(drag, planes.geo, config))
+                if config.semantic:
+                    losses0["semantic"] = float(self._semantic_loss(drag, mesh, config, encoder))
+        losses0["total"] = sum(losses0.values())
+        state = self._state(0 if drag.iterations == 0 else drag.iterations, drag, losses0, self.mesh, t0)
+        reason = self._reason(state, config, 0)
+        if reason is not None:
+            yield dataclasses.replace(state, stop_reason=reason)
+            return
+        yield state
+
+        it = 0
+        while True:
+            it += 1
+            losses = dict(zero)
+            # ---- step 1: drag locally (motion supervision + keep region)
+            ws_geo = ws_geo_now()
+            with self._phase("planes"):
+                planes_geo = g.synthesize(ws_geo, None).geo
+            remaining = drag.targets - drag.handles
+            dist = remaining.norm(dim=1, keepdim=True)
+            d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
+            with self._phase("motion"):
+                q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
+                qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
+                f_q = g.sample_features(planes_geo, q)[0].detach()
+                f_qd = g.sample_features(planes_geo, qd)[0]
+                loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
+                loss = config.w_motion * loss_motion
+                losses["motion"] = float(loss_motion.detach())
+                if drag.keep_points is not None:
+                    loss_keep = self._keep_loss(drag, planes_geo)
+                    loss = loss + config.w_keep * loss_keep
+                    losses["keep"] = float(loss_keep.detach())
+            with self._phase("backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+            with self._phase("optimiser"):
+                opt.step()
+
+            # ---- step 2: shove globally
+            if opt_shove is not None:
+                ws_geo = ws_geo_now()
+                with self._phase("planes"):
+                    planes = g.synthesize(ws_geo, self._ws_tex)
+                with self._phase("mesh"):
+                    if config.semantic:
+                        mesh = g.mesh(ws_geo, self._ws_tex, planes)
+                    else:
+                        with torch.no_grad():
+                            mesh = g.mesh(ws_geo.detach(), self._ws_tex,
+                                          TriPlanes(planes.geo.detach(), planes.tex.detach()))
+                shove = ws_geo.new_zeros(())
+                if config.structure:
+                    with self._phase("structure"), torch.no_grad():
+                        drag.structure = self._track_structure(drag, mesh, config)
+                    with self._phase("structure"):
+                        l_geo = self._structure_loss(drag, planes.geo, config)
+                    shove = shove + config.w_geo * l_geo
+                    losses["structure"] = float(l_geo.detach())
+                if config.semantic:
+                    l_sem = self._semantic_loss(drag, mesh, config, encoder)
+                    shove = shove + config.w_sem * l_sem
+                    losses["semantic"] = float(l_sem.detach())
+                if drag.keep_points is not None:
+                    shove = shove + config.w_keep * self._keep_loss(drag, planes.geo)
+                opt_shove.zero_grad(set_to_none=True)
+                if shove.requires_grad:
+                    with self._phase("backward"):
+                        shove.backward()
+                    with self._phase("optimiser"):
+                        opt_shove.step()
+
+            losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
+                               + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
+            if not all(math.isfinite(v) for v in losses.values()) or not torch.isfinite(param).all():
+                raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
+                                         f"(losses {losses}); the session keeps the last good state")
+
+            # ---- commit this iteration, track the handles on the new shape
+            with torch.no_grad():
+                new_ws = ws_geo_now().detach().clone()
+                with self._phase("planes"):
+                    planes_geo = g.synthesize(new_ws, None).geo
+                with self._phase("tracking"):
+                    drag.handles = self._track_handles(drag, new_ws, planes_geo, config)
+                self._ws_geo = new_ws
+                self._mesh_cache = None
+                drag.iterations += 1
+            with self._phase("mesh"):
+                mesh_now = self.mesh
+            state = self._state(drag.iterations, drag, losses, mesh_now, t0)
+            reason = self._reason(state, config, it)
+            if reason is not None:
+                yield dataclasses.replace(state, stop_reason=reason)
+                return
+            yield state
+
+    def _reason(self, state: IterationState, config: EditConfig, it: int) -> str | None:
+        if state.max_distance <= config.stop_distance:
+            return "reached"
+        if self._stop:
+            return "stopped"
+        if it >= config.max_iters:
+            return "max_iters"
+        return None
+
+    def _state(self, iteration, drag: _Drag, losses, mesh, t0) -> IterationState:
+        dist = (drag.handles - drag.targets).norm(dim=1)
+        return IterationState(iteration, drag.handles.clone(), drag.targets.clone(), dist, dict(losses), mesh,
+                              None if drag.structure is None else drag.structure.clone(),
+                              time.perf_counter() - t0)
+
+    # ---------------------------------------------------------------------------------------------- pieces
+
+    def _prepare(self, drag: _Drag, config: EditConfig, encoder) -> None:
+        """Per-drag references that depend on the config (structure points, embeddings, keep region)."""
+        g, dev = self.generator, self.device
+        key = ("structure", config.n_structure, config.k_neighbors, config.seed, config.structure_patch_radius,
+               config.structure_patch_spacing)
+        if config.structure and drag.setup.get("structure") != key:
+            from .ops import knn
+
+            v0 = drag.mesh0.verts
+            idx = farthest_point_sampling(v0, config.n_structure, start=config.seed % max(1, v0.shape[0]))
+            s0 = v0[idx]
+            nodes = torch.cat([s0, drag.handles0])  # handles join the graph as constrained nodes
+            drag.structure0 = nodes
+            drag.structure = nodes.clone()
+            drag.graph = knn(nodes, min(config.k_neighbors, nodes.shape[0] - 1)).long()
+            offs = lattice_offsets(config.structure_patch_radius, config.structure_patch_spacing, device=dev)
+            with torch.no_grad():
+                pts = (s0[:, None, :] + offs[None]).reshape(-1, 3)
+                drag.pf0 = g.sample_features(drag.planes0, pts)[0].reshape(s0.shape[0], offs.shape[0], -1)
+            drag.setup["structure"] = key
+            drag.setup["structure_offsets"] = offs
+        key = ("semantic", config.encoder, config.n_views, config.view_resolution, config.view_radius,
+               config.view_elevation)
+        if config.semantic and drag.setup.get("semantic") != key:
+            from .ops import orbit_cameras
+
+            mvp, _ = orbit_cameras(config.n_views, radius=config.view_radius, elevation_deg=config.view_elevation,
+                                   device=dev)
+            drag.setup["mvp"] = mvp
+            with torch.no_grad():
+                drag.emb0 = encoder(self._views(drag.mesh0, config, mvp))
+            drag.setup["semantic"] = key
+        key = ("keep", config.keep, config.patch_spacing)
+        if drag.setup.get("keep") != key:
+            if config.keep is None:
+                drag.keep_points = drag.keep_feat0 = None
+            else:
+                spacing = max(config.patch_spacing * 2, 1.0 / g.config.tri_plane_resolution / 2)
+                pts = config.keep.lattice(spacing, device=dev)
+                lo, hi = self.bounds()
+                pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
+                if pts.shape[0] > 8192:
+                    pts = pts[torch.randperm(pts.shape[0], generator=torch.Generator().manual_seed(0))[:8192]
+                              .to(dev)]
+                if pts.shape[0] == 0:
+                    raise EditError(f"the keep region {config.keep.to_dict()} holds no points of the volume")
+                drag.keep_points = pts
+                with torch.no_grad():
+                    drag.keep_feat0 = g.sample_features(drag.planes0, pts)[0]
+            drag.setup["keep"] = key
+
+    def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
+        f = self.generator.sample_features(planes_geo, drag.keep_points)[0]
+        return (f - drag.keep_feat0).abs().mean()
+
+    def _views(self, mesh: GeneratedMesh, config: EditConfig, mvp: torch.Tensor) -> torch.Tensor:
+        """(n_views, 3, R, R) renders in [0, 1] on a white background, row 0 at the top."""
+        from .ops import render
+
+        if mesh.faces.shape[0] == 0:
+            return torch.ones(mvp.shape[0], 3, config.view_resolution, config.view_resolution, device=self.device)
+        colors = ((mesh.rgb + 1.0) * 0.5).clamp(0.0, 1.0)
+        rgba = render(mesh.verts, mesh.faces.to(torch.int32), colors, mvp,
+                      (config.view_resolution, config.view_resolution))
+        img = rgba[..., :3] + (1.0 - rgba[..., 3:4])  # premultiplied over white
+        return img.flip(1).permute(0, 3, 1, 2).contiguous()
+
+    def _semantic_loss(self, drag: _Drag, mesh: GeneratedMesh, config: EditConfig, encoder) -> torch.Tensor:
+        with self._phase("render"):
+            views = self._views(mesh, config, drag.setup["mvp"])
+        with self._phase("encoder"):
+            emb = encoder(views)
+        cos = torch.nn.functional.cosine_similarity(emb, drag.emb0, dim=-1)
+        return (1.0 - cos).sum()
+
+    def _track_structure(self, drag: _Drag, mesh: GeneratedMesh, config: EditConfig) -> torch.Tensor:
+        """ARAP tracking of the structure graph on ``mesh`` with the tracked handles as constraints."""
+        from .ops import arap_solve
+
+        n_h = drag.handles.shape[0]
+        nodes0 = drag.structure0
+        m = nodes0.shape[0] - n_h
+        cur = drag.structure.clone()
+        cur[m:] = drag.handles
+        if mesh.verts.shape[0] == 0:
+            return cur
+        idx_h = torch.arange(m, m + n_h, device=self.device)
+        weights = torch.full((nodes0.shape[0],), float(config.data_weight), device=self.device)
+        weights[m:] = 0.0
+        for _ in range(max(1, config.arap_rounds)):
+            near, _ = nearest_vertices(cur[:m], mesh.verts)
+            anchors = cur.clone()
+            anchors[:m] = mesh.verts[near]
+            if config.arap_iterations == 0 or config.data_weight == 0 and n_h == 0:
+                cur = anchors
+                continue
+            cur = arap_solve(nodes0, drag.graph, targets_idx=idx_h, targets=drag.handles, init=cur,
+                             iterations=config.arap_iterations, anchors=anchors, anchor_weights=weights, tol=0.0)
+        return cur
+
+    def _structure_loss(self, drag: _Drag, planes_geo: torch.Tensor, config: EditConfig) -> torch.Tensor:
+        offs = drag.setup["structure_offsets"]
+        n_h = drag.handles.shape[0]
+        s = drag.structure[:-n_h].detach()
+        pts = (s[:, None, :] + offs[None]).reshape(-1, 3)
+        pf = self.generator.sample_features(planes_geo, pts)[0].reshape(s.shape[0], offs.shape[0], -1)
+        return (pf - drag.pf0).abs().mean()
+
+    def _track_handles(self, drag: _Drag, ws_geo: torch.Tensor, planes_geo: torch.Tensor,
+                       config: EditConfig) -> torch.Tensor:
+        g = self.generator
+        lo, hi = self.bounds()
+        out = drag.handles.clone()
+        coarse = lattice_offsets(max(1, int(round(config.search_radius / config.search_step))), config.search_step,
+                                 device=self.device)
+        coarse = coarse[coarse.norm(dim=1) <= config.search_radius + 1e-9]
+        fine = lattice_offsets(4, config.search_step / 4, device=self.device)
+        finer = lattice_offsets(4, config.search_step / 16, device=self.device)
+        for i in range(out.shape[0]):
+            p = out[i]
+            for offs in (coarse, fine, finer):
+                cand = (p[None] + offs).clamp(lo, hi)
+                feat = g.sample_features(planes_geo, cand)[0]
+                score = (feat - drag.feat0[i]).abs().sum(-1)
+                sdf = g.sdf(ws_geo, cand, planes_geo)[0, :, 0]
+                near = sdf.abs() <= config.surface_band
+                if bool(near.any()):
+                    score = torch.where(near, score, torch.full_like(score, math.inf))
+                p = cand[int(torch.argmin(score))]
+            out[i] = p
+        return out
+
+
+def _fmt(v: torch.Tensor) -> str:
+    return "(" + ", ".join(f"{float(x):.4f}" for x in v) + ")"
