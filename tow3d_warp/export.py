@@ -190,7 +190,7 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 
 def render_preview(verts: torch.Tensor, faces: torch.Tensor, colors: torch.Tensor, resolution: int = 192, *,
-                   azimuth_deg: float = 40.0, elevation_deg: float = 25.0, radius: float = 1.45,
+                   azimuth_deg: float = 40.0, elevation_deg: float = 25.0, radius: float = 1.6,
                    background=(0.93, 0.93, 0.91)) -> torch.Tensor:
     """A lit 3/4 view of a vertex-coloured mesh with the project's rasterizer: (H, W, 3) float in [0, 1], row 0
     at the TOP (ready for :func:`png_bytes`), composited on a light background. Colours (V, 3) in [0, 1] are
