@@ -258,3 +258,22 @@ def test_keep_region_holds_features(chair):
     free = run(None)
     held = run(KeepRegion.box((0.0, -0.3, 0.0), (0.25, 0.2, 0.25)))
     assert held < 0.5 * free, (held, free)
+
+
+def test_surface_mesh_matches_full_mesh_and_gradients(chair):
+    """The sparse differentiable mesh equals generator.mesh and carries the same gradient to the latent."""
+    s = EditSession(chair, seed=3)
+    g = s.generator
+    wg = s._ws_geo.clone().requires_grad_(True)
+    planes = g.synthesize(wg, s._ws_tex)
+    full = g.mesh(wg, s._ws_tex, planes)
+    w2 = s._ws_geo.clone().requires_grad_(True)
+    sparse = s._surface_mesh(w2, g.synthesize(w2, s._ws_tex))
+    assert torch.equal(full.faces, sparse.faces)
+    torch.testing.assert_close(sparse.verts, full.verts, atol=1e-6, rtol=0)
+    torch.testing.assert_close(sparse.rgb, full.rgb, atol=1e-5, rtol=0)
+    wv = torch.randn_like(full.verts)
+    wc = torch.randn_like(full.rgb)
+    (full.verts * wv).sum().add((full.rgb * wc).sum()).backward()
+    (sparse.verts * wv).sum().add((sparse.rgb * wc).sum()).backward()
+    torch.testing.assert_close(w2.grad, wg.grad, atol=1e-4 * wg.grad.abs().max().item(), rtol=1e-3)

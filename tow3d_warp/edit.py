@@ -656,7 +656,7 @@ class EditSession:
                     planes = g.synthesize(ws_geo, self._ws_tex)
                 with self._phase("mesh"):
                     if config.semantic:
-                        mesh = g.mesh(ws_geo, self._ws_tex, planes)
+                        mesh = self._surface_mesh(ws_geo, planes)
                     else:
                         with torch.no_grad():
                             mesh = g.mesh(ws_geo.detach(), self._ws_tex,
@@ -774,6 +774,33 @@ class EditSession:
                 with torch.no_grad():
                     drag.keep_feat0 = g.sample_features(drag.planes0, pts)[0]
             drag.setup["keep"] = key
+
+    def _surface_mesh(self, ws_geo: torch.Tensor, planes: TriPlanes) -> GeneratedMesh:
+        """The mesh of ``ws_geo`` with gradients, computed sparsely: the SDF and deformation of the whole tet grid
+        are evaluated without gradients, and re-evaluated with gradients only at the vertices of tets the surface
+        crosses (the only ones marching tets reads), so the backward pass costs O(surface), not O(grid). Same
+        mesh as ``generator.mesh`` (up to float rounding of the re-evaluation)."""
+        g = self.generator
+        if g.sampler == "torch":
+            from .ops.dmtet import marching_tets_torch as marching_tets
+        else:
+            from .ops.dmtet import marching_tets
+        with torch.no_grad():
+            grid = g.grid_sdf_deformation(ws_geo, planes.geo)
+        sdf, deform = grid.sdf[0, :, 0], grid.deformation[0]
+        if bool(grid.empty[0]):
+            mv, mf = marching_tets(g.tet_verts, g.tet_indices, sdf, deform)
+        else:
+            tets = g.tet_indices.long()
+            pos = sdf[tets] > 0
+            crossing = pos.any(1) & ~pos.all(1)
+            idx = torch.unique(tets[crossing].reshape(-1))
+            sub = g.sdf_deformation(ws_geo, g.tet_verts[idx], planes.geo)
+            sdf = sdf.index_put((idx,), sub.sdf[0, :, 0])
+            deform = deform.index_put((idx,), sub.deformation[0])
+            mv, mf = marching_tets(g.tet_verts, g.tet_indices, sdf, deform)
+        rgb = g.rgb(self._ws_tex, mv, planes.tex)[0] if mv.shape[0] else mv.new_zeros(0, 3)
+        return GeneratedMesh(mv, mf, rgb)
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
         f = self.generator.sample_features(planes_geo, drag.keep_points)[0]

@@ -233,6 +233,9 @@ class TapeFunction(torch.autograd.Function):
             outputs = program.run(*tensors)
         ctx.program = program
         ctx.device = device
+        # Return aliases, not the tensors the program keeps for backward: autograd attaches this node to what is
+        # returned, and a node -> ctx -> program -> output -> node cycle is never freed (it runs through C++).
+        outputs = tuple(o.detach() if isinstance(o, torch.Tensor) else o for o in outputs)
         nondiff = [o for o, slot in zip(outputs, program._outputs) if slot is None]
         if nondiff:
             ctx.mark_non_differentiable(*nondiff)
