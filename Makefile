@@ -24,9 +24,11 @@ system-deps:
 test: $(STAMP) system-deps
 	$(VPY) -m pytest -q
 
-# Main job so far: the kernel profiler on the CPU (smaller sweep; `make profile` runs the full one)
+# The main job: a ToW3D drag edit of the shipped default chair, as a USD timeline with before/after renders
 demo: $(STAMP)
-	$(VPY) -m tow3d_warp.cli profile --device $(DEVICE) --quick --json usd_out/profile_demo.json
+	mkdir -p usd_out
+	$(VPY) -m tow3d_warp.cli edit --task examples/tasks/demo_chair.json --device $(DEVICE) --out usd_out/demo.usdc
+	$(VPY) -m tow3d_warp.cli usd-info usd_out/demo.usdc --filmstrip usd_out/demo_filmstrip.png
 
 profile: $(STAMP)
 	$(VPY) -m tow3d_warp.cli profile --device $(DEVICE) --json usd_out/profile_$(DEVICE).json

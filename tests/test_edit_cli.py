@@ -158,3 +158,15 @@ def test_clip_encoder_needs_weights(handle, tmp_path, capsys):
     rc = main(_args(handle, out, "--clip-weights", str(tmp_path / "nope.pt"), "--max-iters", "1"))
     assert rc == 2 and f"{tmp_path / 'nope.pt'}: weights file not found" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_demo_task_fits_the_shipped_model():
+    """`make demo`'s task must stay valid for the shipped chair: its handle lies on the surface."""
+    from pathlib import Path
+
+    from tow3d_warp.edit_cli import load_task
+
+    task = load_task(Path(__file__).parents[1] / "examples" / "tasks" / "demo_chair.json")
+    s = EditSession(load_default(task["category"]), seed=task["seed"])
+    snap = s.set_drag(task["handles"], task["targets"])
+    assert float(snap.distances.max()) < 1e-3

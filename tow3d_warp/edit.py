@@ -604,16 +604,15 @@ class EditSession:
         losses0 = dict(zero)
         if config.structure or config.semantic:
             with torch.no_grad():
-                ws_geo = ws_geo_now()
-                planes = g.synthesize(ws_geo, self._ws_tex)
-                mesh = g.mesh(ws_geo, self._ws_tex, planes)
+                planes = g.synthesize(ws_geo_now(), self._ws_tex)
+                mesh = self.mesh
                 if config.structure:
                     drag.structure = self._track_structure(drag, mesh, config)
                     losses0["structure"] = float(self._structure_loss(drag, planes.geo, config))
                 if config.semantic:
                     losses0["semantic"] = float(self._semantic_loss(drag, mesh, config, encoder))
         losses0["total"] = sum(losses0.values())
-        state = self._state(0 if drag.iterations == 0 else drag.iterations, drag, losses0, self.mesh, t0)
+        state = self._state(drag.iterations, drag, losses0, self.mesh, t0)
         reason = self._reason(state, config, 0)
         if reason is not None:
             yield dataclasses.replace(state, stop_reason=reason)
