@@ -18,6 +18,8 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("usd-info", help="summarise an edit's USD timeline; render a filmstrip of its frames",
                    add_help=False)
+    sub.add_parser("eval", help="run the evaluation suite (Drag3D vs ToW3D and ablations) and write the report",
+                   add_help=False)
     if not argv or argv[0] in ("-h", "--help"):
         parser.print_help()
         return 0 if argv else 2
@@ -38,8 +40,12 @@ def main(argv=None) -> int:
         from .timeline import usd_info_main
 
         return usd_info_main(rest)
+    if cmd == "eval":
+        from .evaluation.cli import eval_main
+
+        return eval_main(rest)
     parser.print_usage(sys.stderr)
-    print(f"tow3d: error: unknown command {cmd!r} (choose from: profile, train, sample, edit, usd-info)",
+    print(f"tow3d: error: unknown command {cmd!r} (choose from: profile, train, sample, edit, usd-info, eval)",
           file=sys.stderr)
     return 2
 

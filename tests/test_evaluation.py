@@ -1,0 +1,368 @@
+"""The evaluation: metrics against independent references, the shipped suite against the shipped models, and
+`tow3d eval` end to end on the CPU (a tiny selection), its resume and its refusals of bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tow3d_warp.edit import EditConfig
+from tow3d_warp.edit_cli import check_task, load_task
+from tow3d_warp.evaluation import metrics_image as mi
+from tow3d_warp.evaluation.cli import eval_main
+from tow3d_warp.evaluation.suite import BOUND, PARTS, SIZES, find_parts, load_suite
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _images(seed=0, b=3, h=40, w=48, noise=0.1):
+    g = torch.Generator().manual_seed(seed)
+    a = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
+    return a, (a + noise * torch.randn(a.shape, generator=g, dtype=torch.float64)).clamp(0, 1)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# image metrics against independent references
+
+
+def test_psnr_matches_torchmetrics_and_skimage():
+    tm = pytest.importorskip("torchmetrics.functional.image")
+    skm = pytest.importorskip("skimage.metrics")
+    a, b = _images()
+    ours = mi.psnr(a, b)
+    for i in range(a.shape[0]):
+        # torchmetrics returns float32
+        assert float(ours[i]) == pytest.approx(float(tm.peak_signal_noise_ratio(a[i], b[i], data_range=1.0)),
+                                               rel=1e-6)
+        assert float(ours[i]) == pytest.approx(skm.peak_signal_noise_ratio(a[i].numpy(), b[i].numpy(),
+                                                                           data_range=1.0), abs=1e-9)
+    assert float(mi.psnr(a, a)[0]) == pytest.approx(100.0)  # identical images: capped
+
+
+def test_ssim_matches_skimage_and_torchmetrics():
+    tm = pytest.importorskip("torchmetrics.functional.image")
+    skm = pytest.importorskip("skimage.metrics")
+    a, b = _images(1, h=37, w=52)
+    ours = mi.ssim(a, b)
+    for i in range(a.shape[0]):
+        ref = skm.structural_similarity(a[i].permute(1, 2, 0).numpy(), b[i].permute(1, 2, 0).numpy(),
+                                        gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+                                        data_range=1.0, channel_axis=2)
+        assert float(ours[i]) == pytest.approx(ref, abs=1e-10)
+    # torchmetrics reflect-pads and averages over the border windows too: our "reflect" variant is that
+    ref = tm.structural_similarity_index_measure(a, b, data_range=1.0, reduction="none")
+    torch.testing.assert_close(mi.ssim(a, b, padding="reflect"), ref.double(), atol=1e-9, rtol=0)
+    assert torch.allclose(mi.ssim(a, a), torch.ones(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="smaller than the 11x11 window"):
+        mi.ssim(a[:, :, :8], b[:, :, :8])
+    with pytest.raises(ValueError, match="differ in shape"):
+        mi.psnr(a, b[:, :, :20])
+
+
+def test_frechet_distance_matches_scipy_sqrtm():
+    scipy_linalg = pytest.importorskip("scipy.linalg")
+    rng = np.random.default_rng(0)
+    for n1, n2, d in ((50, 70, 8), (20, 30, 64), (9, 40, 200)):
+        a = rng.normal(size=(n1, d))
+        b = 1.3 * rng.normal(size=(n2, d)) + 0.2
+        m1, s1 = mi.gaussian_stats(a)
+        m2, s2 = mi.gaussian_stats(b)
+        np.testing.assert_allclose(m1, a.mean(0))
+        np.testing.assert_allclose(s1, np.cov(a, rowvar=False))
+        covmean = scipy_linalg.sqrtm(s1 @ s2).real
+        ref = float(((m1 - m2) ** 2).sum() + np.trace(s1 + s2 - 2 * covmean))
+        assert mi.frechet_distance(m1, s1, m2, s2) == pytest.approx(ref, rel=1e-6)
+        assert mi.frechet_distance_features(a, b) == pytest.approx(ref, rel=1e-6)
+    assert mi.frechet_distance_features(a, a) == pytest.approx(0.0, abs=1e-6)
+    # two 1-D Gaussians: (m1 - m2)^2 + (s1 - s2)^2
+    assert mi.frechet_distance([0.0], [[4.0]], [1.0], [[9.0]]) == pytest.approx(1.0 + 1.0)
+
+
+def test_effnet_perceptual_and_embedding():
+    net = mi.EffNetPerceptual(64)
+    a, b = _images(2, b=2, h=64, w=64, noise=0.05)
+    _, c = _images(2, b=2, h=64, w=64, noise=0.3)
+    d_ab, d_ac = net.distance(a, b), net.distance(a, c)
+    assert torch.equal(net.distance(a, a), torch.zeros(2, dtype=torch.float64))
+    torch.testing.assert_close(d_ab, net.distance(b, a))
+    assert (d_ab > 0).all() and (d_ac > d_ab).all() and (d_ac < 4).all()
+    # the FD embedding is the semantic loss encoder's: extract_features(x).mean((2, 3))
+    torch.testing.assert_close(net.embed(a.float()), net.encoder(a.float()), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
+def test_lpips_and_fid_hooks(tmp_path):
+    with pytest.raises(mi.WeightsError, match="LPIPS weights file not found"):
+        mi.LpipsAlex(tmp_path / "none.pth")
+    g = torch.Generator().manual_seed(0)
+    sd = {}
+    for (cin, cout, k, _, _), idx in zip(mi._ALEX, mi._ALEX_INDEX):
+        sd[f"features.{idx}.weight"] = 0.05 * torch.randn(cout, cin, k, k, generator=g)
+        sd[f"features.{idx}.bias"] = torch.zeros(cout)
+    for i, c in enumerate(mi._ALEX):
+        sd[f"lin{i}.model.1.weight"] = torch.rand(1, c[1], 1, 1, generator=g)
+    torch.save(sd, tmp_path / "lpips.pth")
+    lp = mi.LpipsAlex(tmp_path / "lpips.pth")
+    a, b = _images(3, b=2, h=64, w=64)
+    assert torch.equal(lp.distance(a, a), torch.zeros(2, dtype=torch.float64))
+    assert (lp.distance(a, b) > 0).all()
+    del sd["lin4.model.1.weight"]
+    torch.save(sd, tmp_path / "partial.pth")
+    with pytest.raises(mi.WeightsError, match=r"missing LPIPS-AlexNet weight 'lin4.model.1.weight'"):
+        mi.LpipsAlex(tmp_path / "partial.pth")
+
+    class Feat(torch.nn.Module):
+        def forward(self, x: torch.Tensor, return_features: bool = False) -> torch.Tensor:
+            return torch.nn.functional.adaptive_avg_pool2d(x, 2).flatten(1) / 255.0
+
+    torch.jit.save(torch.jit.script(Feat()), str(tmp_path / "fid.pt"))
+    fid = mi.TorchScriptFeatures(tmp_path / "fid.pt")
+    f = fid.embed(a.float())
+    assert f.shape == (2, 12)
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    with pytest.raises(mi.WeightsError, match="not a TorchScript file"):
+        mi.TorchScriptFeatures(tmp_path / "bad.pt")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the shipped suite
+
+
+@pytest.fixture(scope="module")
+def suite():
+    return load_suite("default")
+
+
+def test_default_suite_contents(suite):
+    m = suite.manifest
+    assert m["version"] == suite.version and m["digest"] == suite.digest
+    ids = suite.ids()
+    assert len(ids) == len(set(ids))
+    for t in suite.tasks:
+        task = load_task(t.path)  # exactly what `tow3d edit --task` reads
+        assert check_task(task) == task and task["id"] == t.id and "method" not in task
+        assert len(task["handles"]) == len(task["targets"]) in (1, 2)
+        assert all(abs(x) <= BOUND for p in task["targets"] for x in p)
+        if t.kind == "drag":
+            d = [float(np.linalg.norm(np.subtract(q, p))) for p, q in zip(task["handles"], task["targets"])]
+            assert d == pytest.approx([SIZES[t.size]] * len(d), abs=2e-5)
+    for cat in ("chair", "table", "car"):
+        by = lambda split, kind, cat=cat: [t for t in suite.tasks if t.category == cat and t.split == split
+                                           and t.kind == kind]
+        assert len(by("tune", "drag")) == 8 and len(by("heldout", "drag")) == 4
+        assert len(by("tune", "ground-truth")) == 2 and len(by("heldout", "ground-truth")) == 1
+        seeds = m["seeds"][cat]
+        assert not set(seeds["tune"]) & set(seeds["heldout"])
+        assert {t.task["seed"] for t in by("tune", "drag")} <= set(seeds["tune"])
+        assert {t.task["seed"] for t in by("heldout", "drag")} <= set(seeds["heldout"])
+        gt_seeds = {s: {t.ground_truth["procedural_seed"] for t in by(s, "ground-truth")} for s in ("tune", "heldout")}
+        assert not gt_seeds["tune"] & gt_seeds["heldout"]
+        sizes = {t.size for t in by("tune", "drag")}
+        assert sizes == {"small", "medium", "large"}
+        assert any(t.n_handles == 2 for t in by("tune", "drag")) and any(t.n_handles == 1 for t in by("tune", "drag"))
+    assert set(m["splits"]["tune"]) | set(m["splits"]["heldout"]) == set(ids)
+
+
+def test_suite_handles_on_the_shipped_models(suite):
+    """Fails when a model change moved the meshes away from the suite's handles: rebuild the suite then
+    (python -m tow3d_warp.evaluation.suite --rebuild). While a category's model file is the one the suite was built
+    from (same sha256) its meshes can only move through code changes, so a sample is checked (the drag tasks of
+    the first tune and held-out seeds and the first ground-truth task); for a changed model file every task is."""
+    from tow3d_warp.evaluation.suite import _sha256
+    from tow3d_warp.geometry import closest_points_on_mesh
+    from tow3d_warp.models import load_default, model_path
+
+    tol = EditConfig().snap_tolerance
+    worst, checked = {}, []
+    for cat in ("chair", "table", "car"):
+        tasks = [t for t in suite.tasks if t.category == cat]
+        if _sha256(model_path(cat)) == suite.manifest["models"][cat]["sha256"]:
+            seeds = suite.manifest["seeds"][cat]
+            keep = {seeds["tune"][0], seeds["heldout"][0]}
+            gt = next(t.id for t in tasks if t.kind == "ground-truth")
+            tasks = [t for t in tasks if (t.kind == "drag" and t.task["seed"] in keep) or t.id == gt]
+        model = load_default(cat)
+        meshes, parts = {}, {}
+        for t in tasks:
+            key = t.task["seed"] if t.kind == "drag" else t.id
+            if key not in meshes:
+                if t.kind == "drag":
+                    meshes[key] = model.mesh(t.task["seed"])
+                    parts[key] = find_parts(cat, meshes[key].verts, meshes[key].faces)
+                else:
+                    lat = t.load_latent()
+                    with torch.no_grad():
+                        meshes[key] = model.generator.mesh(lat["ws_geo"], lat["ws_tex"])
+            mesh = meshes[key]
+            _, dist, _ = closest_points_on_mesh(torch.tensor(t.handles), mesh.verts, mesh.faces)
+            worst[t.id] = float(dist.max())
+            checked.append(t.id)
+            if t.kind == "drag":  # handles are mesh vertices (up to the JSON's rounding) found by the suite's rules
+                names = [p for p in t.task["tags"] if p in PARTS[cat]]
+                np.testing.assert_allclose(t.handles, [parts[key][p] for p in names], atol=1e-5)
+    bad = {k: round(v, 4) for k, v in worst.items() if v > tol}
+    assert not bad, (f"handles farther than the snap tolerance {tol} from the shipped models' meshes: {bad}; "
+                     f"rebuild the suite: python -m tow3d_warp.evaluation.suite --rebuild")
+    assert len(checked) >= 3 * 5
+
+
+# --------------------------------------------------------------------------------------------------------------
+# tow3d eval end to end
+
+
+def _args(out, *extra):
+    return ["--suite", "default", "--tasks", "car-t01", "--methods", "drag3d,tow3d", "--max-iters", "2",
+            "--views", "2", "--render-res", "48", "--surface-points", "1500", "--fd-samples", "3",
+            "--preview-res", "64", "--set", "n_structure=32", "--set", "view_resolution=64", "--no-progress",
+            "--threads", "1", "--out", str(out), *extra]
+
+
+def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
+    from scipy.spatial import cKDTree
+
+    from tow3d_warp.evaluation import runner as runner_mod
+    from tow3d_warp.metrics import sample_surface
+    from tow3d_warp.models import load_default
+
+    out = tmp_path / "rep"
+    # 1) interrupted after the first entry: it is kept, the run says how to go on
+    real = runner_mod._Runner.run_one
+    calls = {"n": 0}
+
+    def flaky(self, ctx, method, bar=None):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(self, ctx, method, bar)
+
+    monkeypatch.setattr(runner_mod._Runner, "run_one", flaky)
+    assert eval_main(_args(out)) == 130
+    assert "interrupted; 1 entries kept" in capsys.readouterr().err
+    first = json.loads((out / "results.json").read_text())
+    assert list(first["entries"]) == ["car-t01/drag3d"]
+    monkeypatch.setattr(runner_mod._Runner, "run_one", real)
+
+    # 2) resumed: only the missing entry runs
+    assert eval_main(_args(out)) == 0
+    err = capsys.readouterr().err
+    assert "2 (task, method) entries selected, 1 already done, 1 to run" in err
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["entries"]) == {"car-t01/drag3d", "car-t01/tow3d"}
+    assert res["entries"]["car-t01/drag3d"] == first["entries"]["car-t01/drag3d"]
+    assert [r["ran"] for r in res["runs"]] == [1, 1] and res["runs"][0]["interrupted"]
+
+    # 3) nothing left to run
+    assert eval_main(_args(out)) == 0
+    assert "2 already done, 0 to run" in capsys.readouterr().err
+    again = json.loads((out / "results.json").read_text())
+    assert again["entries"] == res["entries"] and len(again["runs"]) == 3 and again["runs"][2]["ran"] == 0
+
+    model = load_default("car")
+    orig = model.mesh(json.loads((Path(load_suite().root) / "tasks" / "car-t01.json").read_text())["seed"])
+    pb = sample_surface(orig.verts.double(), orig.faces, 1500, seed=0)[0].numpy()
+    for method in ("drag3d", "tow3d"):
+        e = res["entries"][f"car-t01/{method}"]
+        assert e["status"] == "ok" and e["iterations"] == 2 and e["max_iters"] == 2 and e["reached"] is False
+        assert e["initial_distances"] == pytest.approx([SIZES[e["size"]]], abs=1e-4)
+        assert e["final_max_distance"] < e["initial_distances"][0]
+        assert e["wall_time_s"] > 0 and len(e["image"]["per_view"]["psnr"]) == 2
+        assert 0 < e["image"]["ssim"] <= 1 and e["image"]["psnr"] > 10 and e["image"]["effnet_perceptual"] >= 0
+        assert e["edited_mesh"]["faces"] > 0
+        # the mesh metrics, recomputed independently with scipy from the saved latent
+        lat = torch.load(out / "latents" / f"car-t01__{method}.pt", weights_only=True)
+        with torch.no_grad():
+            edited = model.generator.mesh(lat["ws_geo"], lat["ws_tex"])
+        pa = sample_surface(edited.verts.double(), edited.faces, 1500, seed=1)[0].numpy()
+        dab, dba = cKDTree(pb).query(pa)[0], cKDTree(pa).query(pb)[0]
+        assert e["mesh"]["chamfer_l1"] == pytest.approx(0.5 * (dab.mean() + dba.mean()), rel=1e-6)
+        assert e["mesh"]["hausdorff"] == pytest.approx(max(dab.max(), dba.max()), rel=1e-6)
+    report = (out / "report.md").read_text()
+    for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
+                    "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |"):
+        assert heading in report
+    figs = out / "report_figures"
+    for name in ("qualitative_tune.png", "bars_tune_psnr.png", "bars_tune_fd_effnet.png", "bars_tune_hausdorff.png",
+                 "bars_tune_reached.png"):
+        assert (figs / name).stat().st_size > 1000 and f"report_figures/{name}" in report
+    # the report alone, from results.json, to another place
+    assert eval_main(_args(out, "--report-only", "--report", str(tmp_path / "docs" / "RESULTS.md"))) == 0
+    assert (tmp_path / "docs" / "RESULTS_figures" / "qualitative_tune.png").is_file()
+    # another max_iters into the same folder is refused
+    assert eval_main(_args(out)[:-2] + ["--out", str(out), "--max-iters", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "was written with other settings (max_iters 2 there, 3 here)" in err
+
+
+def test_eval_ground_truth_task(tmp_path):
+    out = tmp_path / "gt"
+    args = _args(out)
+    args[args.index("car-t01")] = "car-gt01"
+    args[args.index("drag3d,tow3d")] = "drag3d"
+    args[args.index("--max-iters") + 1] = "1"
+    assert eval_main(args) == 0
+    e = json.loads((out / "results.json").read_text())["entries"]["car-gt01/drag3d"]
+    g = e["ground_truth"]
+    for k in ("intended_fit", "original_fit", "intended_true", "original_true"):
+        assert g[f"chamfer_to_{k}"] > 0
+    # after one step the result is still (nearly) the start: nearer the original fit than the intended one
+    assert g["chamfer_to_original_fit"] < g["chamfer_to_intended_fit"] and g["closer_to_intended_fit"] is False
+    assert g["chamfer_original_fit_to_intended_fit"] > 0
+    assert "### Ground-truth tasks" in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--methods", "drag3d,foo"], "unknown method 'foo' (choose from drag3d, structure-only, semantic-only, tow3d)"),
+    (["--categories", "sofa"], "unknown category 'sofa' (choose from chair, table, car)"),
+    (["--suite", "nope"], "unknown suite 'nope' (shipped suites: default; or give a folder holding manifest.json)"),
+    (["--split", "test"], "unknown split 'test' (choose from tune, heldout, all)"),
+    (["--tasks", "chair-zz"], ("no task of suite 'default' matches --split all --categories chair,table,car "
+                               "--tasks chair-zz")),
+    (["--limit", "0"], "limit must be an integer >= 1, got 0"),
+    (["--render-res", "16"], "render_resolution must be an integer >= 32, got 16"),
+    (["--set", "bogus=1"], "--set expects KEY=VALUE with KEY an EditConfig field"),
+    (["--device", "meta"], "--device meta: only cpu and cuda devices are supported"),
+])
+def test_eval_bad_input(tmp_path, capsys, flags, message):
+    assert eval_main(["--out", str(tmp_path / "o"), "--no-progress", *flags]) == 2
+    err = capsys.readouterr().err
+    assert f"tow3d eval: error: {message}" in err and "usage: tow3d eval" in err
+    assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_eval_unwritable_out_and_missing_weights(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert eval_main(["--out", str(f), "--tasks", "car-t01"]) == 2
+    assert f"tow3d eval: error: --out {f}: is a file, not a folder" in capsys.readouterr().err
+    assert eval_main(["--out", str(f / "sub"), "--tasks", "car-t01"]) == 2
+    assert f"tow3d eval: error: --out {f / 'sub'}: cannot create the folder (Not a directory)" in \
+        capsys.readouterr().err
+    missing = tmp_path / "lpips.pth"
+    assert eval_main(["--out", str(tmp_path / "o"), "--tasks", "car-t01", "--lpips-weights", str(missing)]) == 2
+    assert f"tow3d eval: error: {missing}: LPIPS weights file not found" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "results.json").exists()
+    assert eval_main(["--out", str(tmp_path / "none"), "--report-only"]) == 2
+    assert "no results file (run `tow3d eval` with this --out first)" in capsys.readouterr().err
+
+
+def test_suite_task_runs_with_tow3d_edit(suite, tmp_path, capsys):
+    """A suite task file is a `tow3d edit --task` file."""
+    from tow3d_warp.edit_cli import edit_main
+
+    t = next(t for t in suite.tasks if t.id == "car-t01")
+    rc = edit_main(["--task", str(t.path), "--method", "drag3d", "--max-iters", "1", "--no-progress", "--no-png",
+                    "--out", str(tmp_path / "e.usdc")])
+    assert rc == 0, capsys.readouterr()
+    assert "handle 0: distance 0.0300 ->" in capsys.readouterr().out
+    assert math.isfinite(t.displacement)
