@@ -18,6 +18,8 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("usd-info", help="summarise an edit's USD timeline; render a filmstrip of its frames",
                    add_help=False)
+    sub.add_parser("serve", help="the browser editor: click handles, drag targets, Run/Stop/Undo, export",
+                   add_help=False)
     sub.add_parser("eval", help="run the evaluation suite (Drag3D vs ToW3D and ablations) and write the report",
                    add_help=False)
     if not argv or argv[0] in ("-h", "--help"):
@@ -40,12 +42,16 @@ def main(argv=None) -> int:
         from .timeline import usd_info_main
 
         return usd_info_main(rest)
+    if cmd == "serve":
+        from .serve import serve_main
+
+        return serve_main(rest)
     if cmd == "eval":
         from .evaluation.cli import eval_main
 
         return eval_main(rest)
     parser.print_usage(sys.stderr)
-    print(f"tow3d: error: unknown command {cmd!r} (choose from: profile, train, sample, edit, usd-info, eval)",
+    print(f"tow3d: error: unknown command {cmd!r} (choose from: profile, train, sample, edit, usd-info, serve, eval)",
           file=sys.stderr)
     return 2
 

@@ -403,7 +403,7 @@ class EditSession:
         self.seed = seed
         self._ws_geo = ws_geo
         self._ws_tex = ws_tex
-        self._undo: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self._undo: list[tuple[torch.Tensor, torch.Tensor, GeneratedMesh | None]] = []
         self._drag: _Drag | None = None
         self._stop = False
         self._encoder = encoder
@@ -437,6 +437,11 @@ class EditSession:
     @property
     def targets(self) -> torch.Tensor | None:
         return None if self._drag is None else self._drag.targets.clone()
+
+    @property
+    def has_drag(self) -> bool:
+        """Whether a drag is set (``set_drag`` called and not ended by ``commit``/``undo``)."""
+        return self._drag is not None
 
     @property
     def can_undo(self) -> bool:
@@ -532,7 +537,7 @@ class EditSession:
         drag = _Drag(targets=targets, handles0=handles.clone(), snap=snap, ws_geo0=self._ws_geo.clone(),
                      ws_tex0=self._ws_tex.clone(), mesh0=self.mesh, planes0=planes0, feat0=feat0,
                      handles=handles.clone())
-        self._undo.append((self._ws_geo.clone(), self._ws_tex.clone()))
+        self._undo.append((self._ws_geo.clone(), self._ws_tex.clone(), self._mesh_cache))
         return drag
 
     def commit(self) -> None:
@@ -544,13 +549,13 @@ class EditSession:
         """Restore the latent from before the last drag (exactly) and end that drag. False if nothing to undo."""
         if not self._undo:
             return False
-        self._ws_geo, self._ws_tex = self._undo.pop()
-        self._mesh_cache = None
+        self._ws_geo, self._ws_tex, self._mesh_cache = self._undo.pop()
         self._drag = None
         return True
 
     def stop(self) -> None:
-        """Ask a running ``run`` to stop after the current iteration (safe from another thread)."""
+        """Ask a running ``run`` to stop after the current iteration (safe from another thread). Called while no run
+        is in progress (e.g. during ``set_drag``), it ends the next run at its first state."""
         self._stop = True
 
     # ---------------------------------------------------------------------------------------------- the loop
@@ -583,8 +588,13 @@ class EditSession:
         start, stop = self._rows(config)
         drag = self._drag
         encoder = self._encoder_for(config) if config.semantic else None
-        self._stop = False
         t0 = time.perf_counter()
+        try:
+            yield from self._run(config, drag, start, stop, encoder, t0)
+        finally:
+            self._stop = False  # a stop() asked for before or during this run ends it; none carries over
+
+    def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float):
         self._prepare(drag, config, encoder)
 
         g = self.generator
