@@ -298,7 +298,8 @@ def test_second_run_is_refused_and_stop_works(fake, monkeypatch):
     assert fake.request_run(config_for_method("drag3d", max_iters=400))
     assert fake.running
     assert not fake.request_run()
-    assert "already running" in fake.last_message and "ignored" in fake.last_message
+    # the worker's own "running ..." line may land after the refusal: look in the message log
+    assert any("already running" in text and "ignored" in text for _, text in fake.messages)
     # nothing else while it runs
     assert not fake.request_undo() and not fake.request_reset() and not fake.request_new_shape(seed=4)
     assert fake.click(*_ray_to((0.1, 0.1, 0.0))) == "refused" and len(fake.handles) == 1
