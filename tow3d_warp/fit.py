@@ -24,8 +24,9 @@ What is optimised (``mode``), starting from the mean latent:
 * ``"w"``: one w per mapping, shared by all rows (the generator's native latent space), from ``w_avg``.
 * ``"z"``: the codes ``z_geo``, ``z_tex`` through the mapping networks, from the mean of the training codes.
 
-``"w+"`` is the default because it reached the lowest held-out Chamfer-L1 within a few hundred steps in the
-measurement recorded in docs/MODELS.md ("Latent fitting").
+``"w+"`` is the default: on held-out chairs (3 procedural, 3 real; 300 steps) it reached a mean Chamfer-L1 of
+18.3e-3 against 26.3e-3 for ``"w"``, 34.4e-3 for ``"z"`` and 45.6e-3 for the mean latent itself (docs/MODELS.md,
+"How quality is measured", has the table). Its learning rate 0.02 was the better of 0.02 and 0.05 there.
 
 Targets: a procedural shape (:class:`tow3d_warp.data.procedural.ProceduralShape`), a sweethome
 :class:`tow3d_warp.data.sweethome.MeshShape`, a ``trimesh.Trimesh`` (wrapped into a MeshShape, vertex colours used
@@ -51,10 +52,11 @@ import torch
 from .data import SDFSamples
 from .train import TrainSettings, build_pool, truncated_sdf_l1
 
-__all__ = ["FIT_MODES", "FitTarget", "FitResult", "prepare_target", "fit_latent", "target_sdf_loss", "DEFAULT_LR"]
+__all__ = ["DEFAULT_LR", "FIT_MODES", "FitResult", "FitTarget", "fit_latent", "prepare_target", "target_sdf_loss"]
 
 FIT_MODES = ("w+", "w", "z")
-#: Adam learning rate per mode (measured; see docs/MODELS.md): w rows have std ~0.55 around w_avg, z has std ~1
+#: Adam learning rate per mode: the best of those tried on held-out chairs (w+: 0.01, 0.02, 0.05; w: 0.05; z: 0.05,
+#: 0.1; see docs/MODELS.md)
 DEFAULT_LR = {"w+": 0.02, "w": 0.05, "z": 0.1}
 #: the box the generators' worlds span
 WORLD_HALF = 0.5
@@ -90,7 +92,7 @@ class FitTarget:
     def device(self) -> torch.device:
         return self.points.device
 
-    def to(self, device) -> "FitTarget":
+    def to(self, device) -> FitTarget:
         d = torch.device(device)
         return dataclasses.replace(self, points=self.points.to(d), sdf=self.sdf.to(d), rgb=self.rgb.to(d),
                                    near=self.near.to(d), far=self.far.to(d))
