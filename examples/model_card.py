@@ -35,8 +35,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import platform
 import statistics
 import sys
 import time
@@ -173,19 +171,10 @@ def _rel(path) -> str:
 
 
 def _cpu_name() -> str:
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count()
-    return f"{name}, {cores} cores"
+    from tow3d_warp.hardware import cpu_name
+
+    return cpu_name()
+
 
 
 def _pick(indices: list[int], k: int) -> list[int]:

@@ -1,7 +1,6 @@
 """`tow3d edit` end to end on the CPU, the USD timeline of an edit, and the CLI's refusals of bad input."""
 
 import json
-import math
 
 import numpy as np
 import pytest

@@ -9,11 +9,29 @@ import numpy as np
 import pytest
 import torch
 
-from tow3d_warp.metrics import (chamfer_l1, connected_components, hausdorff, nn_distances, normal_consistency,
-                                sample_surface, surface_metrics, watertight)
+from tow3d_warp.metrics import (
+    chamfer_l1,
+    connected_components,
+    hausdorff,
+    nn_distances,
+    normal_consistency,
+    sample_surface,
+    surface_metrics,
+    watertight,
+)
 
 cKDTree = pytest.importorskip("scipy.spatial").cKDTree
 trimesh = pytest.importorskip("trimesh")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread for this module (brute-force NN blocks and the fits are slower with more on a shared CPU);
+    the previous setting is restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _rand(n, seed, scale=1.0):
@@ -69,14 +87,14 @@ def test_concentric_spheres():
     assert hausdorff(r1 * d, r2 * d) == pytest.approx(r2 - r1, rel=1e-9)
     assert normal_consistency(r1 * d, d, r2 * d, d) == pytest.approx(1.0, abs=1e-12)
     # independent samples: ~|r1 - r2| (the sampling adds a little: NN distances are never below the gap)
-    a, b = r1 * _sphere_dirs(10000, 1), r2 * _sphere_dirs(10000, 2)
+    a, b = r1 * _sphere_dirs(6000, 1), r2 * _sphere_dirs(6000, 2)
     cd, hd = chamfer_l1(a, b), hausdorff(a, b)
     assert r2 - r1 <= cd < (r2 - r1) * 1.03
     assert r2 - r1 <= hd < (r2 - r1) * 1.4
     # the same from meshes: icospheres sampled by area
     s1, s2 = trimesh.creation.icosphere(4, radius=r1), trimesh.creation.icosphere(4, radius=r2)
-    p1, n1 = sample_surface(torch.tensor(s1.vertices), torch.tensor(s1.faces), 10000, seed=0)
-    p2, n2 = sample_surface(torch.tensor(s2.vertices), torch.tensor(s2.faces), 10000, seed=1)
+    p1, n1 = sample_surface(torch.tensor(s1.vertices), torch.tensor(s1.faces), 6000, seed=0)
+    p2, n2 = sample_surface(torch.tensor(s2.vertices), torch.tensor(s2.faces), 6000, seed=1)
     assert chamfer_l1(p1, p2) == pytest.approx(r2 - r1, rel=0.03)
     assert normal_consistency(p1, n1, p2, n2) > 0.999
 
@@ -157,7 +175,6 @@ def test_generated_mesh_topology_matches_trimesh():
 
     if "chair" not in available():
         pytest.skip("the default chair model is not shipped")
-    torch.set_num_threads(1)
     mesh = load_default("chair").mesh(0)
     tm = trimesh.Trimesh(mesh.verts.numpy(), mesh.faces.numpy(), process=False)
     assert watertight(mesh.verts, mesh.faces) == _tm_closed(tm)
@@ -218,7 +235,6 @@ def chair_model():
 
     if "chair" not in available():
         pytest.skip("the default chair model is not shipped")
-    torch.set_num_threads(1)
     return load_default("chair")
 
 
@@ -245,7 +261,7 @@ def test_fit_latent_reduces_sdf_loss_and_chamfer(chair_model):
     assert np.mean(res.rgb_losses[-10:]) < np.mean(res.rgb_losses[:5])
     l0, l1 = target_sdf_loss(m, start.ws_geo, target), target_sdf_loss(m, res.ws_geo, target)
     assert l1 < 0.8 * l0
-    ref_p, ref_n = _surface_of(target.shape, 5000, 1)
+    ref_p, _ = _surface_of(target.shape, 5000, 1)
     cds = []
     for r in (start, res):
         mesh = r.mesh(m)

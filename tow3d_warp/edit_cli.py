@@ -184,7 +184,7 @@ def edit_main(argv) -> int:
         p.error(f"--threads must be >= 1, got {args.threads}")
 
     from .cli import _device
-    from .edit import EditConfig, EditError, KeepRegion, config_for_method
+    from .edit import EditError, KeepRegion, config_for_method
     from .export import ExportError, check_output_path
 
     device = _device(p, args.device)

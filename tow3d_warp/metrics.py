@@ -35,18 +35,18 @@ import numbers
 import torch
 
 __all__ = [
-    "sample_surface",
-    "nn_distances",
-    "surface_metrics",
-    "chamfer_l1",
-    "hausdorff",
-    "normal_consistency",
-    "watertight",
-    "connected_components",
     "DEFAULT_CHUNK",
+    "chamfer_l1",
+    "connected_components",
+    "hausdorff",
+    "nn_distances",
+    "normal_consistency",
+    "sample_surface",
+    "surface_metrics",
+    "watertight",
 ]
 
-#: query points per torch.cdist block: a block holds ``chunk * len(B)`` float64 distances (1024 x 20k points = 160 MB)
+#: query points per distance block: a block holds ``chunk * len(B)`` float64 distances (1024 x 20k points = 160 MB)
 DEFAULT_CHUNK = 1024
 
 

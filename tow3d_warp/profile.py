@@ -250,14 +250,10 @@ OPS = {"triplane": _triplane_rows, "raster": _raster_rows, "arap": _arap_rows, "
 
 
 def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    from .hardware import cpu_model
+
+    return cpu_model()
+
 
 
 def environment(device: torch.device) -> dict:

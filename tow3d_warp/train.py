@@ -34,10 +34,9 @@ import hashlib
 import json
 import math
 import os
-import platform
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -387,21 +386,10 @@ def _position_maps(G: GET3DGenerator, learn: bool, max_res: int = 1 << 30) -> li
 
 
 def _hardware(device: torch.device) -> str:
-    if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)} (cuda)"
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count()
-    return f"{cpu}, {cores} cores, torch {torch.get_num_threads()} threads"
+    from .hardware import device_description
+
+    return device_description(device)
+
 
 
 def _atomic_torch_save(obj, path: Path) -> None:

@@ -34,7 +34,6 @@ import datetime as _dt
 import json
 import math
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass, field
@@ -118,17 +117,10 @@ def _now() -> str:
 
 def device_description(device: torch.device) -> str:
     """The card's name for a CUDA device, else the CPU's model name and core count."""
-    if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)} (CUDA)"
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name}, {os.cpu_count()} cores, torch {torch.get_num_threads()} threads"
+    from ..hardware import device_description as describe
+
+    return describe(device)
+
 
 
 def _jsonable(x):
