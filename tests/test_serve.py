@@ -731,3 +731,25 @@ def test_editor_in_headless_chromium(tmp_path):
         srv.stop()
     hosts = {u.split("/")[2] for u in requests if "://" in u and not u.startswith(("data:", "blob:"))}
     assert requests and all(h.split(":")[0] == "127.0.0.1" for h in hosts), hosts
+
+
+def test_gizmo_moves_apply_as_deltas(fake):
+    """A gizmo drag moves the target by the gizmo's motion since the drag began, even when the client's copy of the
+    gizmo position disagrees with the server's (as seen under load in headless Chromium)."""
+    from types import SimpleNamespace
+
+    assert fake.click(*_ray_to((0.0, 0.0, 0.0))) == "added"
+    hid = fake._handles[0].hid
+    t0 = fake.targets[0].copy()
+    cb = fake._gizmo_callback(hid)
+    client = object()
+
+    def ev(pos, phase):
+        return SimpleNamespace(client=client, target=SimpleNamespace(position=pos), phase=phase)
+
+    cb(ev((0.0, 0.0, 0.0), "start"))       # a stale client position at the origin
+    cb(ev((0.0, 0.02, 0.0), "update"))
+    np.testing.assert_allclose(fake.targets[0], t0 + [0.0, 0.02, 0.0], atol=1e-9)
+    cb(ev((0.0, 0.03, 0.0), "end"))
+    np.testing.assert_allclose(fake.targets[0], t0 + [0.0, 0.03, 0.0], atol=1e-9)
+    assert hid not in fake._gizmo_drag_start
