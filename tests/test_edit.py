@@ -268,7 +268,7 @@ def test_surface_mesh_matches_full_mesh_and_gradients(chair):
     planes = g.synthesize(wg, s._ws_tex)
     full = g.mesh(wg, s._ws_tex, planes)
     w2 = s._ws_geo.clone().requires_grad_(True)
-    sparse = s._surface_mesh(w2, g.synthesize(w2, s._ws_tex))
+    sparse = s._extract(w2, g.synthesize(w2, s._ws_tex), grad=True)
     assert torch.equal(full.faces, sparse.faces)
     torch.testing.assert_close(sparse.verts, full.verts, atol=1e-6, rtol=0)
     torch.testing.assert_close(sparse.rgb, full.rgb, atol=1e-5, rtol=0)

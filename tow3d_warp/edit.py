@@ -173,6 +173,10 @@ class EditConfig:
         w_motion, w_geo, w_sem, w_keep: loss weights.
         keep: optional KeepRegion.
         seed: seeds the farthest-point start.
+    Speed
+        mesh_band: per-iteration mesh extraction re-evaluates the SDF only within this many grid cells of the
+            last surface (``generator.band.NarrowBandGrid``); 0 evaluates the whole grid every time.
+        mesh_refresh: a whole-grid evaluation at least every this many extractions (and for the last state).
     """
 
     lr: float = 2e-3
@@ -193,7 +197,7 @@ class EditConfig:
     k_neighbors: int = 5
     structure_patch_radius: int = 1
     structure_patch_spacing: float = 0.0156
-    arap_rounds: int = 2
+    arap_rounds: int = 1
     arap_iterations: int = 8
     data_weight: float = 1.0
     n_views: int = 6
@@ -207,6 +211,8 @@ class EditConfig:
     w_keep: float = 20.0
     keep: KeepRegion | None = None
     seed: int = 0
+    mesh_band: int = 3
+    mesh_refresh: int = 10
 
     def __post_init__(self):
         def pos(name, integer=False, allow_zero=False):
@@ -223,9 +229,10 @@ class EditConfig:
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep"):
             pos(name, allow_zero=True)
-        for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations"):
+        for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
+                     "mesh_band"):
             pos(name, integer=True, allow_zero=True)
-        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution"):
+        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh"):
             pos(name, integer=True)
         if self.search_step > self.search_radius:
             raise EditError(f"EditConfig.search_step ({self.search_step}) must not exceed search_radius "
@@ -408,6 +415,8 @@ class EditSession:
         self._stop = False
         self._encoder = encoder
         self._mesh_cache: GeneratedMesh | None = None
+        self._mesh_banded = False  # whether _mesh_cache came from a narrow-band extraction
+        self._band = self._band_key = None
         self.timings: dict[str, float] | None = None  # set to {} to collect per-phase seconds (profile_edit.py)
         self.generator.ensure_tet_grid()
 
@@ -550,6 +559,7 @@ class EditSession:
         if not self._undo:
             return False
         self._ws_geo, self._ws_tex, self._mesh_cache = self._undo.pop()
+        self._mesh_banded = False
         self._drag = None
         return True
 
@@ -593,6 +603,9 @@ class EditSession:
             yield from self._run(config, drag, start, stop, encoder, t0)
         finally:
             self._stop = False  # a stop() asked for before or during this run ends it; none carries over
+            if self._mesh_banded:  # the caller left mid-run: the next .mesh is evaluated on the whole grid
+                self._mesh_cache = None
+                self._mesh_banded = False
 
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float):
         self._prepare(drag, config, encoder)
@@ -629,14 +642,21 @@ class EditSession:
             return
         yield state
 
+        band = self._band_for(config)
+        if band is not None:
+            band.reset()
+        planes_next = None  # tri-planes of the current latent with gradients, from the end of the last iteration
         it = 0
         while True:
             it += 1
             losses = dict(zero)
             # ---- step 1: drag locally (motion supervision + keep region)
-            ws_geo = ws_geo_now()
-            with self._phase("planes"):
-                planes_geo = g.synthesize(ws_geo, None).geo
+            if planes_next is None:
+                with self._phase("planes"):
+                    planes_geo = g.synthesize(ws_geo_now(), None).geo
+            else:
+                planes_geo = planes_next.geo
+            planes_next = None
             remaining = drag.targets - drag.handles
             dist = remaining.norm(dim=1, keepdim=True)
             d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
@@ -657,6 +677,7 @@ class EditSession:
                 loss.backward()
             with self._phase("optimiser"):
                 opt.step()
+            del planes_geo, loss
 
             # ---- step 2: shove globally
             if opt_shove is not None:
@@ -664,12 +685,7 @@ class EditSession:
                 with self._phase("planes"):
                     planes = g.synthesize(ws_geo, self._ws_tex)
                 with self._phase("mesh"):
-                    if config.semantic:
-                        mesh = self._surface_mesh(ws_geo, planes)
-                    else:
-                        with torch.no_grad():
-                            mesh = g.mesh(ws_geo.detach(), self._ws_tex,
-                                          TriPlanes(planes.geo.detach(), planes.tex.detach()))
+                    mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
                 shove = ws_geo.new_zeros(())
                 if config.structure:
                     with self._phase("structure"), torch.no_grad():
@@ -690,6 +706,7 @@ class EditSession:
                         shove.backward()
                     with self._phase("optimiser"):
                         opt_shove.step()
+                del planes, mesh, shove
 
             losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
                                + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
@@ -697,21 +714,31 @@ class EditSession:
                 raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
                                          f"(losses {losses}); the session keeps the last good state")
 
-            # ---- commit this iteration, track the handles on the new shape
+            # ---- commit this iteration, track the handles on the new shape. The new latent's tri-planes are
+            # computed once, with gradients, and serve the tracking, this state's mesh and the next drag step.
+            ws_next = ws_geo_now()
+            with self._phase("planes"):
+                planes_next = g.synthesize(ws_next, self._ws_tex)
             with torch.no_grad():
-                new_ws = ws_geo_now().detach().clone()
-                with self._phase("planes"):
-                    planes_geo = g.synthesize(new_ws, None).geo
+                new_ws = ws_next.detach().clone()
+                geo_now = planes_next.geo.detach()
                 with self._phase("tracking"):
-                    drag.handles = self._track_handles(drag, new_ws, planes_geo, config)
+                    drag.handles = self._track_handles(drag, new_ws, geo_now, config)
                 self._ws_geo = new_ws
-                self._mesh_cache = None
                 drag.iterations += 1
-            with self._phase("mesh"):
-                mesh_now = self.mesh
-            state = self._state(drag.iterations, drag, losses, mesh_now, t0)
+                with self._phase("mesh"):
+                    self._mesh_cache = self._extract(new_ws, TriPlanes(geo_now, planes_next.tex.detach()),
+                                                     grad=False, band=band)
+                self._mesh_banded = band is not None and band.since_full > 0
+            state = self._state(drag.iterations, drag, losses, self._mesh_cache, t0)
             reason = self._reason(state, config, it)
             if reason is not None:
+                planes_next = None
+                if band is not None and band.since_full:
+                    with torch.no_grad(), self._phase("mesh"):  # the last state's mesh from the whole grid
+                        self._mesh_cache = self.generator.mesh(new_ws, self._ws_tex)
+                    state = dataclasses.replace(state, mesh=self._mesh_cache)
+                self._mesh_banded = False
                 yield dataclasses.replace(state, stop_reason=reason)
                 return
             yield state
@@ -784,31 +811,55 @@ class EditSession:
                     drag.keep_feat0 = g.sample_features(drag.planes0, pts)[0]
             drag.setup["keep"] = key
 
-    def _surface_mesh(self, ws_geo: torch.Tensor, planes: TriPlanes) -> GeneratedMesh:
-        """The mesh of ``ws_geo`` with gradients, computed sparsely: the SDF and deformation of the whole tet grid
-        are evaluated without gradients, and re-evaluated with gradients only at the vertices of tets the surface
-        crosses (the only ones marching tets reads), so the backward pass costs O(surface), not O(grid). Same
-        mesh as ``generator.mesh`` (up to float rounding of the re-evaluation)."""
+    def _band_for(self, config: EditConfig):
+        """The session's NarrowBandGrid for this config (None when ``mesh_band`` is 0)."""
+        if config.mesh_band == 0:
+            return None
+        key = (config.mesh_band, config.mesh_refresh)
+        if getattr(self, "_band_key", None) != key:
+            from .generator.band import NarrowBandGrid
+
+            self._band = NarrowBandGrid(self.generator, rings=config.mesh_band, refresh=config.mesh_refresh)
+            self._band_key = key
+        return self._band
+
+    def _extract(self, ws_geo: torch.Tensor, planes: TriPlanes, *, grad: bool, band=None,
+                 full: bool = False) -> GeneratedMesh:
+        """The mesh of ``ws_geo`` (``planes`` are its tri-planes).
+
+        The grid SDF and deformation come without gradients, from ``band`` (a NarrowBandGrid: only near the last
+        surface; ``full=True`` forces the whole grid) or from the whole grid when ``band`` is None. With
+        ``grad=True`` they are re-evaluated with gradients only at the vertices of tets the surface crosses (the
+        only ones marching tets reads), so the backward pass costs O(surface), not O(grid). Same mesh as
+        ``generator.mesh`` (up to float rounding of the re-evaluation, and the band's stated limits)."""
         g = self.generator
         if g.sampler == "torch":
             from .ops.dmtet import marching_tets_torch as marching_tets
         else:
             from .ops.dmtet import marching_tets
         with torch.no_grad():
-            grid = g.grid_sdf_deformation(ws_geo, planes.geo)
-        sdf, deform = grid.sdf[0, :, 0], grid.deformation[0]
-        if bool(grid.empty[0]):
-            mv, mf = marching_tets(g.tet_verts, g.tet_indices, sdf, deform)
-        else:
-            tets = g.tet_indices.long()
-            pos = sdf[tets] > 0
-            crossing = pos.any(1) & ~pos.all(1)
-            idx = torch.unique(tets[crossing].reshape(-1))
+            if band is None:
+                grid = g.grid_sdf_deformation(ws_geo.detach(), planes.geo.detach())
+                sdf, deform, empty = grid.sdf[0, :, 0], grid.deformation[0], bool(grid.empty[0])
+            else:
+                sdf, deform, empty = band(ws_geo, planes.geo, full=full)
+        if grad and not empty:
+            idx = None if band is None else band.crossing_vertices(sdf)
+            if idx is None:
+                tets = g.tet_indices.long()
+                pos = sdf[tets] > 0
+                crossing = pos.any(1) & ~pos.all(1)
+                idx = torch.unique(tets[crossing].reshape(-1))
             sub = g.sdf_deformation(ws_geo, g.tet_verts[idx], planes.geo)
             sdf = sdf.index_put((idx,), sub.sdf[0, :, 0])
             deform = deform.index_put((idx,), sub.deformation[0])
-            mv, mf = marching_tets(g.tet_verts, g.tet_indices, sdf, deform)
-        rgb = g.rgb(self._ws_tex, mv, planes.tex)[0] if mv.shape[0] else mv.new_zeros(0, 3)
+        tets = g.tet_indices
+        if band is not None and not empty:
+            tets = band.candidate_tets(sdf)  # the same mesh from the few tets the surface can cross
+            tets = g.tet_indices if tets is None else tets
+        with contextlib.nullcontext() if grad else torch.no_grad():
+            mv, mf = marching_tets(g.tet_verts, tets, sdf, deform)
+            rgb = g.rgb(self._ws_tex, mv, planes.tex)[0] if mv.shape[0] else mv.new_zeros(0, 3)
         return GeneratedMesh(mv, mf, rgb)
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:

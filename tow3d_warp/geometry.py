@@ -74,17 +74,22 @@ def closest_points_on_mesh(points: torch.Tensor, verts: torch.Tensor, faces: tor
 
 
 def nearest_vertices(points: torch.Tensor, verts: torch.Tensor, chunk: int = 1 << 24) -> tuple[torch.Tensor, torch.Tensor]:
-    """Index (P,) int64 and distance (P,) of the nearest vertex of ``verts`` (V, 3) to each point (P, 3)."""
+    """Index (P,) int64 and distance (P,) of the nearest vertex of ``verts`` (V, 3) to each point (P, 3).
+
+    The search ranks vertices by |v|^2 - 2 p.v from one matrix product (several times faster than pairwise
+    differences), so two vertices whose distances differ by less than the product's rounding (about 1e-7 of
+    the squared coordinates in float32) may be told apart wrongly; the returned distance is the exact one."""
     if verts.shape[0] == 0:
         raise ValueError("no vertices to search")
-    per = max(1, chunk // verts.shape[0])
-    idx, dist = [], []
+    v = verts
+    vv = (v * v).sum(1)
+    per = max(1, chunk // v.shape[0])
+    idx = []
     for s in range(0, points.shape[0], per):
-        d = torch.cdist(points[s:s + per].to(verts.dtype), verts, compute_mode="donot_use_mm_for_euclid_dist")
-        dm, im = d.min(1)
-        idx.append(im)
-        dist.append(dm)
-    return torch.cat(idx), torch.cat(dist)
+        p = points[s:s + per].to(v.dtype)
+        idx.append(torch.addmm(vv[None, :], p, v.t(), alpha=-2.0).argmin(1))
+    idx = torch.cat(idx)
+    return idx, (v[idx] - points.to(v.dtype)).norm(dim=1)
 
 
 def farthest_point_sampling(points: torch.Tensor, m: int, start: int = 0) -> torch.Tensor:
