@@ -663,10 +663,8 @@ def test_editor_in_headless_chromium(tmp_path):
                 page.screenshot(path=str(tmp_path / "handle.png"), timeout=60_000)
                 assert len(srv.handles) == 1  # the drag added no handle
                 target = srv.targets[0].copy()
-                # (the arrow drag should leave x and z alone; in 2 of 3 clean-clone CI runs headless Chromium reported
-                # the gizmo jumping to x = z = 0 during the drag -- an open issue, see the session note -- so only
-                # the upward motion is asserted here)
                 assert target[1] > t0[1] + 0.03
+                np.testing.assert_allclose(target[[0, 2]], t0[[0, 2]], atol=0.01)  # the up arrow moves y alone
                 d0 = np.linalg.norm(target - handle0)
 
                 # ---- Run: the handle moves toward the target over the iterations; a second Run is refused; Stop
@@ -737,8 +735,9 @@ def test_editor_in_headless_chromium(tmp_path):
 
 
 def test_gizmo_moves_apply_as_deltas(fake):
-    """A gizmo drag moves the target by the gizmo's motion since the drag began, even when the client's copy of the
-    gizmo position disagrees with the server's (as seen under load in headless Chromium)."""
+    """A gizmo drag moves the target by the gizmo's motion between client-reported positions, even when the
+    client's copy of the gizmo position disagrees with the server's (seen under load in headless Chromium: the
+    client reported x = z = 0). viser's "start" event carries the server's copy, so it is not a reference."""
     from types import SimpleNamespace
 
     assert fake.click(*_ray_to((0.0, 0.0, 0.0))) == "added"
@@ -748,11 +747,19 @@ def test_gizmo_moves_apply_as_deltas(fake):
     client = object()
 
     def ev(pos, phase):
-        return SimpleNamespace(client=client, target=SimpleNamespace(position=pos), phase=phase)
+        return SimpleNamespace(client=client, target=SimpleNamespace(position=tuple(pos)), phase=phase)
 
-    cb(ev((0.0, 0.0, 0.0), "start"))       # a stale client position at the origin
-    cb(ev((0.0, 0.02, 0.0), "update"))
+    y = float(t0[1])
+    cb(ev(t0, "start"))                       # the server's copy of the gizmo position
+    np.testing.assert_array_equal(fake.targets[0], t0)
+    cb(ev((0.0, y + 0.01, 0.0), "update"))    # the client's copy is off in x and z: the first update is the reference
+    np.testing.assert_allclose(fake.targets[0], t0, atol=1e-9)
+    cb(ev((0.0, y + 0.03, 0.0), "update"))
     np.testing.assert_allclose(fake.targets[0], t0 + [0.0, 0.02, 0.0], atol=1e-9)
-    cb(ev((0.0, 0.03, 0.0), "end"))
+    cb(ev((0.0, y + 0.04, 0.0), "end"))
     np.testing.assert_allclose(fake.targets[0], t0 + [0.0, 0.03, 0.0], atol=1e-9)
     assert hid not in fake._gizmo_drag_start
+    # a client without drag phases: its first event is the reference
+    cb(ev((0.5, 0.5, 0.5), None))
+    cb(ev((0.5, 0.52, 0.5), None))
+    np.testing.assert_allclose(fake.targets[0], t0 + [0.0, 0.05, 0.0], atol=1e-9)

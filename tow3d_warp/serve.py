@@ -289,7 +289,7 @@ class EditorServer:
         self._push_event = threading.Event()
         self._throttle = Throttle(self.max_rate)
         self._gizmo_active_until = 0.0
-        self._gizmo_drag_start: dict = {}  # hid -> (client position at drag start, server target then)
+        self._gizmo_drag_start: dict = {}  # hid -> [first client position of the drag, server target at its start]
 
         self._session = self._new_session(model, seed)
         self._view = self._view_of(self._session.mesh)
@@ -1062,16 +1062,22 @@ class EditorServer:
                 idx = next((i for i, h in enumerate(self._handles) if h.hid == hid), None)
             if idx is None:
                 return
-            # Apply the gizmo's motion since the drag started to the server's target: robust to a client whose
-            # copy of the gizmo position lags the server's (seen under load in headless Chromium).
+            # Apply the gizmo's motion since the drag began to the server's target. Only client-reported positions
+            # are subtracted from each other: the "start" event carries the server's copy of the gizmo position,
+            # and a client whose copy differs from it (seen in headless Chromium under load: x = z = 0) would
+            # otherwise teleport the target by the difference.
             pos = np.asarray(ev.target.position, dtype=np.float64)
             phase = getattr(ev, "phase", None)
             start = self._gizmo_drag_start.get(hid)
             if phase == "start" or start is None:
                 with self._lock:
                     server_t = np.asarray(self._handles[idx].target, dtype=np.float64).copy()
-                start = (pos.copy(), server_t)
+                start = [None, server_t]
                 self._gizmo_drag_start[hid] = start
+                if phase == "start":
+                    return  # no client position yet: the first update's is the reference
+            if start[0] is None:
+                start[0] = pos.copy()
             if phase == "end":
                 self._gizmo_drag_start.pop(hid, None)
             new_target = start[1] + (pos - start[0])
