@@ -120,3 +120,24 @@ def test_edit_with_band_equals_edit_on_whole_grid(chair):
     assert len(runs[0]) == 5
     with pytest.raises(EditError, match="EditConfig.mesh_refresh must be a positive integer, got 0"):
         EditConfig(mesh_refresh=0)
+
+
+def test_run_without_meshes_gives_the_same_edit(chair):
+    """run(meshes=False): the same handles and final mesh, intermediate states without meshes."""
+    v = EditSession(chair, seed=3).mesh.verts
+    h = v[v[:, 1].argmax()]
+    t = h + torch.tensor([0.0, 0.05, 0.0])
+    cfg = EditConfig(structure=False, semantic=False, max_iters=3)
+    out = []
+    for meshes in (True, False):
+        s = EditSession(chair, seed=3)
+        s.set_drag(h[None], t[None])
+        out.append((list(s.run(cfg, meshes=meshes)), s))
+    (a, sa), (b, sb) = out
+    assert [x.mesh is None for x in b] == [False, True, True, False]
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x.handles, y.handles, atol=1e-6, rtol=0)
+    assert torch.equal(a[-1].mesh.faces, b[-1].mesh.faces)
+    torch.testing.assert_close(b[-1].mesh.verts, a[-1].mesh.verts, atol=1e-6, rtol=0)
+    ref = chair.generator.mesh(*sb.ws)  # the last state's mesh is the whole grid's
+    assert torch.equal(b[-1].mesh.faces, ref.faces) and torch.equal(sb.mesh.faces, ref.faces)

@@ -325,7 +325,8 @@ class IterationState:
     handles: (n, 3) tracked handle positions; targets: (n, 3); distances: (n,) |handle - target|;
     losses: {"motion", "keep", "structure", "semantic", "total"} as evaluated in this iteration (structure and
     semantic are measured on the shape before this iteration's shove step; 0 when the module is off);
-    mesh: the current GeneratedMesh (detached); structure: (m, 3) tracked structure points or None;
+    mesh: the current GeneratedMesh (detached; None for the intermediate states of ``run(meshes=False)``);
+    structure: (m, 3) tracked structure points or None;
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped".
     """
 
@@ -585,11 +586,15 @@ class EditSession:
             raise EditError(f"EditConfig.rows {config.rows} must select rows within [0, {n}) of ws_geo")
         return start, stop
 
-    def run(self, config: EditConfig | None = None) -> Iterator[IterationState]:
+    def run(self, config: EditConfig | None = None, *, meshes: bool = True) -> Iterator[IterationState]:
         """Optimise the current drag; yields the state of iteration 0 (the shape as it is) and then one state per
         iteration until every handle is within ``stop_distance`` of its target, ``max_iters`` iterations have
         run in this call, or :meth:`stop` is called (or the caller stops iterating). The last state has a
-        ``stop_reason``. The session keeps the latent of the last finished iteration."""
+        ``stop_reason``. The session keeps the latent of the last finished iteration.
+
+        ``meshes=False`` skips the per-iteration mesh of the states (their ``mesh`` is None, except iteration 0's
+        and the last state's): for callers that only need the result, such as the evaluation, it saves one mesh
+        extraction per iteration (most of a Drag3D iteration's time)."""
         config = EditConfig() if config is None else config
         if not isinstance(config, EditConfig):
             raise EditError(f"run() takes an EditConfig, got {type(config).__name__}")
@@ -600,14 +605,15 @@ class EditSession:
         encoder = self._encoder_for(config) if config.semantic else None
         t0 = time.perf_counter()
         try:
-            yield from self._run(config, drag, start, stop, encoder, t0)
+            yield from self._run(config, drag, start, stop, encoder, t0, meshes)
         finally:
             self._stop = False  # a stop() asked for before or during this run ends it; none carries over
             if self._mesh_banded:  # the caller left mid-run: the next .mesh is evaluated on the whole grid
                 self._mesh_cache = None
                 self._mesh_banded = False
 
-    def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float):
+    def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
+             meshes: bool = True):
         self._prepare(drag, config, encoder)
 
         g = self.generator
@@ -636,7 +642,7 @@ class EditSession:
                     losses0["semantic"] = float(self._semantic_loss(drag, mesh, config, encoder))
         losses0["total"] = sum(losses0.values())
         state = self._state(drag.iterations, drag, losses0, self.mesh, t0)
-        reason = self._reason(state, config, 0)
+        reason = self._reason(state.max_distance, config, 0)
         if reason is not None:
             yield dataclasses.replace(state, stop_reason=reason)
             return
@@ -726,25 +732,26 @@ class EditSession:
                     drag.handles = self._track_handles(drag, new_ws, geo_now, config)
                 self._ws_geo = new_ws
                 drag.iterations += 1
-                with self._phase("mesh"):
-                    self._mesh_cache = self._extract(new_ws, TriPlanes(geo_now, planes_next.tex.detach()),
-                                                     grad=False, band=band)
-                self._mesh_banded = band is not None and band.since_full > 0
-            state = self._state(drag.iterations, drag, losses, self._mesh_cache, t0)
-            reason = self._reason(state, config, it)
+            dist_now = (drag.handles - drag.targets).norm(dim=1)
+            reason = self._reason(float(dist_now.max()) if dist_now.numel() else 0.0, config, it)
+            mesh_now = None
+            with torch.no_grad(), self._phase("mesh"):
+                if meshes:
+                    mesh_now = self._extract(new_ws, TriPlanes(geo_now, planes_next.tex.detach()), grad=False,
+                                             band=band)
+                if reason is not None and (mesh_now is None or (band is not None and band.since_full > 0)):
+                    mesh_now = self.generator.mesh(new_ws, self._ws_tex)  # the last state: the whole grid
+            self._mesh_cache = mesh_now
+            self._mesh_banded = mesh_now is not None and reason is None and band is not None and band.since_full > 0
+            state = self._state(drag.iterations, drag, losses, mesh_now, t0)
             if reason is not None:
                 planes_next = None
-                if band is not None and band.since_full:
-                    with torch.no_grad(), self._phase("mesh"):  # the last state's mesh from the whole grid
-                        self._mesh_cache = self.generator.mesh(new_ws, self._ws_tex)
-                    state = dataclasses.replace(state, mesh=self._mesh_cache)
-                self._mesh_banded = False
                 yield dataclasses.replace(state, stop_reason=reason)
                 return
             yield state
 
-    def _reason(self, state: IterationState, config: EditConfig, it: int) -> str | None:
-        if state.max_distance <= config.stop_distance:
+    def _reason(self, max_distance: float, config: EditConfig, it: int) -> str | None:
+        if max_distance <= config.stop_distance:
             return "reached"
         if self._stop:
             return "stopped"

@@ -395,7 +395,7 @@ class _Runner:
         try:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
-            for state in session.run(cfg):
+            for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
                 if bar is not None:
