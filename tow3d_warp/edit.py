@@ -51,7 +51,7 @@ from .generator.network import TriPlanes
 from .geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 
 __all__ = ["EditConfig", "KeepRegion", "EditSession", "IterationState", "SnapResult", "EditError", "METHODS",
-           "config_for_method"]
+           "config_for_method", "parse_overrides"]
 
 METHODS = ("tow3d", "drag3d", "structure-only", "semantic-only")
 
@@ -303,6 +303,37 @@ def config_for_method(method: str, **overrides) -> EditConfig:
             raise EditError(f"method {method!r} has {key}={want}, but the config says {key}={overrides[key]}")
     overrides.update(structure=structure, semantic=semantic)
     return EditConfig(**overrides)
+
+
+def parse_overrides(items, exclude=("keep", "structure", "semantic")) -> dict:
+    """``["KEY=VALUE", ...]`` (the CLIs' ``--set``) -> EditConfig field overrides, typed by the field (bools as
+    0/1/true/false, ``rows`` as ``START:STOP`` with STOP optional). Fields in ``exclude`` are refused (the CLIs
+    set them with their own flags). Raises EditError naming the bad item; values are checked by EditConfig."""
+    types = {f.name: str(f.type) for f in dataclasses.fields(EditConfig)}
+    out = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or key not in types or key in exclude:
+            raise EditError(f"--set expects KEY=VALUE with KEY an EditConfig field (not {', '.join(exclude)}), "
+                            f"got {item!r}")
+        t = types[key]
+        try:
+            if t == "bool":
+                if value.lower() not in ("0", "1", "true", "false"):
+                    raise ValueError(value)
+                out[key] = value.lower() in ("1", "true")
+            elif t == "int":
+                out[key] = int(value)
+            elif t == "float":
+                out[key] = float(value)
+            elif key == "rows":
+                a, _, b = value.partition(":")
+                out[key] = (int(a), int(b) if b else None)
+            else:
+                out[key] = value
+        except ValueError:
+            raise EditError(f"--set {key}: not a valid value: {value!r}") from None
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -113,34 +113,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _parse_set(p, items, base: dict) -> dict:
-    import dataclasses
+    from .edit import EditError, parse_overrides
 
-    from .edit import EditConfig
-
-    types = {f.name: f.type for f in dataclasses.fields(EditConfig)}
-    out = dict(base)
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in types or key in ("keep", "structure", "semantic"):
-            p.error(f"--set expects KEY=VALUE with KEY an EditConfig field, got {item!r}")
-        t = str(types[key])
-        try:
-            if t == "bool":
-                if value.lower() not in ("0", "1", "true", "false"):
-                    raise ValueError(value)
-                out[key] = value.lower() in ("1", "true")
-            elif t == "int":
-                out[key] = int(value)
-            elif t == "float":
-                out[key] = float(value)
-            elif key == "rows":
-                a, _, b = value.partition(":")
-                out[key] = (int(a), int(b) if b else None)
-            else:
-                out[key] = value
-        except ValueError:
-            p.error(f"--set {key}: not a valid value: {value!r}")
-    return out
+    try:
+        return {**base, **parse_overrides(items)}
+    except EditError as exc:
+        p.error(str(exc))
 
 
 def edit_main(argv) -> int:

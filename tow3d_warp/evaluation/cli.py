@@ -73,34 +73,14 @@ def _csv(text: str | None) -> tuple | None:
 
 
 def _parse_set(items) -> dict:
-    import dataclasses
+    from ..edit import EditError, parse_overrides
 
-    from ..edit import EditConfig
-
-    types = {f.name: str(f.type) for f in dataclasses.fields(EditConfig)}
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in types or key in ("keep", "structure", "semantic", "max_iters"):
-            raise _UsageError(f"--set expects KEY=VALUE with KEY an EditConfig field (not keep, structure, semantic "
-                              f"or max_iters), got {item!r}")
-        t = types[key]
-        try:
-            if t == "bool":
-                if value.lower() not in ("0", "1", "true", "false"):
-                    raise ValueError(value)
-                out[key] = value.lower() in ("1", "true")
-            elif t == "int":
-                out[key] = int(value)
-            elif t == "float":
-                out[key] = float(value)
-            elif key == "rows":
-                a, _, b = value.partition(":")
-                out[key] = [int(a), int(b) if b else None]
-            else:
-                out[key] = value
-        except ValueError:
-            raise _UsageError(f"--set {key}: not a valid value: {value!r}") from None
+    try:
+        out = parse_overrides(items, exclude=("keep", "structure", "semantic", "max_iters"))
+    except EditError as exc:
+        raise _UsageError(str(exc)) from None
+    if "rows" in out:
+        out["rows"] = list(out["rows"])  # as stored in results.json
     return out
 
 
