@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from .generator import GeneratorConfig, GET3DGenerator
-from .models import CATEGORIES, default_config, save_model
+from .models import CATEGORIES, _atomic_save, default_config, save_model
 
 __all__ = [
     "TrainSettings",
@@ -240,10 +240,7 @@ def build_pool(shape, settings: TrainSettings, index: int, cache_dir: Path | Non
         points, sdf, rgb = s.points, s.sdf, s.rgb
     points, sdf, rgb = (t.detach().to("cpu", torch.float32).contiguous() for t in (points, sdf, rgb))
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        torch.save({"points": points, "sdf": sdf, "rgb": rgb}, tmp)
-        os.replace(tmp, path)
+        _atomic_save({"points": points, "sdf": sdf, "rgb": rgb}, path)
     return _pool_from(name, points, sdf, rgb, settings)
 
 
@@ -390,16 +387,6 @@ def _hardware(device: torch.device) -> str:
 
     return device_description(device)
 
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _truncate_log(path: Path, step: int) -> None:
@@ -575,7 +562,7 @@ def train(settings: TrainSettings, out_dir, *, shapes: Sequence | None = None, c
         return out
 
     def save_checkpoint(at_step: int) -> None:
-        _atomic_torch_save({
+        _atomic_save({
             "version": CHECKPOINT_VERSION, "step": at_step, "config": dataclasses.asdict(config),
             "settings": dataclasses.asdict(settings), "shape_names": names,
             "generator": G.state_dict(), "codes": codes.state_dict(), "opt": opt.state_dict(),
