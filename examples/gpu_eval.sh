@@ -24,6 +24,11 @@ if [ -n "${SMOKE:-}" ]; then  # a 3-iteration edit of one task first: a GPU-only
     --max-iters 3 --device cuda:0 --out /tmp/eval/smoke --no-progress --fd-samples 4 > "$out/smoke.txt" 2>&1 \
     || { tail -n 60 "$out/smoke.txt"; exit 1; }
 fi
+if [ -n "${PROFILE:-}" ]; then  # the edit iteration's phases first (examples/profile_edit.py), as gpu_edit.sh does
+  python3 examples/profile_edit.py --device cuda:0 --category chair --iters 15 --warmup 5 \
+    --json "$out/profile_edit_chair_cuda.json" > "$out/profile_edit_chair_cuda.txt" 2>&1
+  grep -v Warning "$out/profile_edit_chair_cuda.txt" | tail -n 16
+fi
 echo "$(date -u +%FT%TZ) start ${METHODS:-drag3d,tow3d} ${EVAL_ARGS:-}" >> "$work/calls.txt"
 timeout --signal=INT "${EVAL_SECONDS:-500}" python3 -m tow3d_warp.cli eval --suite default \
   --methods "${METHODS:-drag3d,tow3d}" --split all --max-iters "${MAX_ITERS:-100}" --device cuda:0 --out "$work" \
