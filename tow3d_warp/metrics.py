@@ -37,6 +37,7 @@ import torch
 __all__ = [
     "DEFAULT_CHUNK",
     "chamfer_l1",
+    "component_labels",
     "connected_components",
     "hausdorff",
     "nn_distances",
@@ -289,15 +290,11 @@ def watertight(verts, faces) -> bool:
     return bool(torch.isin(reverse, uniq).all())
 
 
-def connected_components(verts, faces) -> int:
-    """Number of connected pieces of a triangle mesh: faces are connected when they share a vertex (by index).
-    Vertices referenced by no face are ignored. Raises ValueError like :func:`watertight`."""
-    v, f = _mesh(verts, faces)
-    used = torch.unique(f.reshape(-1))
-    remap = torch.full((v.shape[0],), -1, dtype=torch.int64, device=f.device)
-    remap[used] = torch.arange(used.numel(), device=f.device)
-    f = remap[f]
-    label = torch.arange(used.numel(), device=f.device)
+def component_labels(faces: torch.Tensor, n_verts: int) -> torch.Tensor:
+    """(n_verts,) int64 label per vertex of its connected piece (faces sharing a vertex index are connected; the
+    label is the piece's smallest vertex index); vertices referenced by no face keep their own index."""
+    f = faces.long()
+    label = torch.arange(int(n_verts), device=f.device)
     e0 = torch.cat([f[:, 0], f[:, 1], f[:, 2]])
     e1 = torch.cat([f[:, 1], f[:, 2], f[:, 0]])
     while True:
@@ -312,6 +309,13 @@ def connected_components(verts, faces) -> int:
                 break
             new = jumped
         if torch.equal(new, label):
-            break
+            return label
         label = new
-    return int(torch.unique(label).numel())
+
+
+def connected_components(verts, faces) -> int:
+    """Number of connected pieces of a triangle mesh: faces are connected when they share a vertex (by index).
+    Vertices referenced by no face are ignored. Raises ValueError like :func:`watertight`."""
+    v, f = _mesh(verts, faces)
+    label = component_labels(f, v.shape[0])
+    return int(torch.unique(label[torch.unique(f.reshape(-1))]).numel())

@@ -43,6 +43,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..metrics import component_labels
+
 __all__ = [
     "BOUND",
     "CATEGORIES",
@@ -332,47 +334,13 @@ def load_suite(name_or_path="default", *, verify_digest: bool = True) -> Suite:
 # finding parts on a generated mesh
 
 
-def _component_labels(faces: torch.Tensor, n_verts: int) -> torch.Tensor:
-    """Per-vertex label of the connected piece (faces sharing a vertex index are connected); unused vertices keep
-    their own label. scipy's union-find when scipy is installed, else min-label propagation in torch (the same
-    partition, other label values)."""
-    f = faces.long()
-    try:
-        import scipy.sparse
-        from scipy.sparse.csgraph import connected_components
-    except ImportError:
-        scipy = None
-    if scipy is not None:
-        fn = f.numpy()
-        rows = np.concatenate([fn[:, 0], fn[:, 1], fn[:, 2]])
-        cols = np.concatenate([fn[:, 1], fn[:, 2], fn[:, 0]])
-        g = scipy.sparse.coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n_verts, n_verts))
-        return torch.from_numpy(connected_components(g, directed=False)[1].astype(np.int64))
-    label = torch.arange(n_verts)
-    e0 = torch.cat([f[:, 0], f[:, 1], f[:, 2]])
-    e1 = torch.cat([f[:, 1], f[:, 2], f[:, 0]])
-    while True:
-        m = torch.minimum(label[e0], label[e1])
-        new = label.clone()
-        new.scatter_reduce_(0, e0, m, reduce="amin")
-        new.scatter_reduce_(0, e1, m, reduce="amin")
-        while True:
-            jumped = new[new]
-            if torch.equal(jumped, new):
-                break
-            new = jumped
-        if torch.equal(new, label):
-            return label
-        label = new
-
-
 def _main_component(verts: torch.Tensor, faces: torch.Tensor) -> tuple[np.ndarray, float]:
     """(vertices of the largest piece by area (K, 3) float64, its share of the total area)."""
     v = verts.detach().double().cpu()
     f = faces.detach().long().cpu()
     if f.shape[0] == 0:
         return np.zeros((0, 3)), 0.0
-    label = _component_labels(f, v.shape[0])
+    label = component_labels(f, v.shape[0])
     area = 0.5 * torch.linalg.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]).norm(dim=1)
     face_label = label[f[:, 0]]
     uniq, inv = torch.unique(face_label, return_inverse=True)
