@@ -6,19 +6,13 @@
 # packs the folder into $OUT/eval_$NAME.tgz.partNN (15 MB parts; `cat parts | tar -xz` unpacks it).
 #   NAME=gpu_full METHODS=drag3d,tow3d EVAL_SECONDS=500 bash examples/gpu_eval.sh
 set -uo pipefail
-out=${OUT:-gpu_out}
 name=${NAME:-gpu_full}
 work=/tmp/eval/$name
-mkdir -p "$out" "$work"
-last=$(ls -d .gpu/[0-9]* | sort -V | tail -n 1)
-bash "$last/install-warp.sh" > "$out/install.txt" 2>&1 || { cat "$out/install.txt"; exit 1; }
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+source "$(dirname "$0")/gpu_setup.sh"
+mkdir -p "$work"
 if [ -f "reports/$name/results.json" ] && [ ! -f "$work/results.json" ]; then
   cp -r "reports/$name/." "$work/"  # a fresh machine: resume from the carried folder
 fi
-nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv > "$out/gpu.csv" 2>&1
-python3 -c "import torch, warp; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'warp', warp.__version__)" \
-  > "$out/versions.txt" 2>&1
 if [ -n "${SMOKE:-}" ]; then  # a 3-iteration edit of one task first: a GPU-only failure costs seconds, not a call
   python3 -m tow3d_warp.cli eval --suite default --methods drag3d,tow3d --categories chair --limit 1 \
     --max-iters 3 --device cuda:0 --out /tmp/eval/smoke --no-progress --fd-samples 4 > "$out/smoke.txt" 2>&1 \
