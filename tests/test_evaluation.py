@@ -366,3 +366,25 @@ def test_suite_task_runs_with_tow3d_edit(suite, tmp_path, capsys):
     assert rc == 0, capsys.readouterr()
     assert "handle 0: distance 0.0300 ->" in capsys.readouterr().out
     assert math.isfinite(t.displacement)
+
+
+def test_success_table_keeps_devices_apart():
+    """Wall times of entries from different devices are reported per device, never averaged together."""
+    from types import SimpleNamespace
+
+    from tow3d_warp.evaluation.report import _Report
+
+    def entry(task, device, wall, per_it):
+        return {"task": task, "method": "tow3d", "split": "tune", "kind": "drag", "category": "chair",
+                "size": "small", "status": "ok", "reached": True, "final_max_distance": 0.001,
+                "target_surface_distances": [0.001], "iterations": 10, "wall_time_s": wall,
+                "time_per_iteration_s": per_it, "device": device}
+
+    store = SimpleNamespace(entries={"a/tow3d": entry("a", "cpu", 30.0, 3.0), "b/tow3d": entry("b", "cuda:0", 1.0, 0.1),
+                                     "c/tow3d": entry("c", "cuda:0", 3.0, 0.3)})
+    rep = _Report(store, SimpleNamespace(out="."), None, None, None)
+    row = rep.success_table("tune")[2]
+    assert "cpu 30.0; cuda:0 2.0" in row and "cpu 3.00; cuda:0 0.20" in row
+    store.entries.pop("a/tow3d")
+    row = rep.success_table("tune")[2]
+    assert "| 2.0 | 0.20 |" in row

@@ -976,7 +976,8 @@ def render_points_preview(verts, faces, colors, *, handles=None, targets=None, r
     from .ops import orbit_cameras
 
     cam = _preview_camera()
-    img = render_preview(verts.detach().cpu(), faces.detach().cpu(), colors.detach().cpu(), resolution, **cam)
+    # rendered where the mesh lives (a GPU machine's Warp may have no CPU compiler); the image comes back on the CPU
+    img = render_preview(verts.detach(), faces.detach(), colors.detach().to(verts.device), resolution, **cam)
     mvp, _ = orbit_cameras(1, radius=cam["radius"], elevation_deg=cam["elevation_deg"],
                            azimuth_offset_deg=cam["azimuth_deg"])
     dot = max(1.5, resolution / 80)

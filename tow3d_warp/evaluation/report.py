@@ -306,8 +306,14 @@ class _Report:
         r["final_median"] = statistics.median(finals) if finals else None
         r["surface"] = _mean(max(e["target_surface_distances"]) for e in ok if e.get("target_surface_distances"))
         r["iters"] = _mean(e["iterations"] for e in ok)
-        r["wall"] = _mean(e["wall_time_s"] for e in ok)
-        r["per_it"] = _mean(e["time_per_iteration_s"] for e in ok)
+        devices = sorted({e.get("device", "?") for e in ok})
+        per_dev = [(d, [e for e in ok if e.get("device", "?") == d]) for d in devices]
+        if len(devices) > 1:  # times from different devices are not averaged together
+            r["wall"] = "; ".join(f"{d} {_f(_mean(e['wall_time_s'] for e in x), 1)}" for d, x in per_dev)
+            r["per_it"] = "; ".join(f"{d} {_f(_mean(e['time_per_iteration_s'] for e in x), 2)}" for d, x in per_dev)
+        else:
+            r["wall"] = _mean(e["wall_time_s"] for e in ok)
+            r["per_it"] = _mean(e["time_per_iteration_s"] for e in ok)
         return r
 
     def success_table(self, split) -> list[str]:
@@ -323,7 +329,8 @@ class _Report:
             cells = [_label(m), f"{r['n']} ({r['ok']})", f"{r['reached']}/{r['n']} ({pct(r['share'])})"]
             cells += [pct(r.get(f"cat:{c}")) for c in cats] + [pct(r.get(f"size:{s}")) for s in sizes]
             cells += [_f(r["final_mean"], 4), _f(r["final_median"], 4), _f(r["surface"], 4), _f(r["iters"], 1),
-                      _f(r["wall"], 1), _f(r["per_it"], 2)]
+                      r["wall"] if isinstance(r["wall"], str) else _f(r["wall"], 1),
+                      r["per_it"] if isinstance(r["per_it"], str) else _f(r["per_it"], 2)]
             lines.append("| " + " | ".join(cells) + " |")
         return lines
 

@@ -336,7 +336,7 @@ class _Runner:
         n = self.s.surface_points
         refs = {"intended_fit": _surface(intended, n, 2), "original_fit": surface0}
         for name, key in (("intended_true", "edited"), ("original_true", "source")):
-            tm = ProceduralShape.from_dict(gt[key]).mesh(64)
+            tm = ProceduralShape.from_dict(gt[key]).mesh(64, device=self.device)  # where Warp can run
             from ..metrics import sample_surface
 
             refs[name] = sample_surface(torch.tensor(tm.vertices, dtype=torch.float64),
