@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import os
 import re
+import shutil
 import time
 import urllib.request
 from pathlib import Path
@@ -683,6 +685,12 @@ def test_editor_in_headless_chromium(tmp_path):
                 _wait(lambda: len(srv._viser.get_clients()) == 1, 30, "the second client to leave")
                 log("second client came and went")
                 _wait(lambda: len(srv.history) >= 3 or not srv.running, 120, "two iterations")
+                page.screenshot(path=str(tmp_path / "running.png"), timeout=60_000)  # mid-edit
+                keep = os.environ.get("TOW3D_SCREENSHOTS")  # e.g. for the README's picture of the editor
+                if keep:
+                    Path(keep).mkdir(parents=True, exist_ok=True)
+                    for name in ("editor.png", "handle.png", "running.png"):
+                        shutil.copy(tmp_path / name, Path(keep) / name)
                 page.get_by_role("button", name="Stop", exact=True).click()
                 _wait(lambda: srv.busy is None, 120, "the run to stop")
                 log(f"run stopped after {srv.history[-1]['iteration']} iterations")
