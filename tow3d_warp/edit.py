@@ -854,19 +854,18 @@ class EditSession:
         if config.mesh_band == 0:
             return None
         key = (config.mesh_band, config.mesh_refresh)
-        if getattr(self, "_band_key", None) != key:
+        if self._band_key != key:
             from .generator.band import NarrowBandGrid
 
             self._band = NarrowBandGrid(self.generator, rings=config.mesh_band, refresh=config.mesh_refresh)
             self._band_key = key
         return self._band
 
-    def _extract(self, ws_geo: torch.Tensor, planes: TriPlanes, *, grad: bool, band=None,
-                 full: bool = False) -> GeneratedMesh:
+    def _extract(self, ws_geo: torch.Tensor, planes: TriPlanes, *, grad: bool, band=None) -> GeneratedMesh:
         """The mesh of ``ws_geo`` (``planes`` are its tri-planes).
 
         The grid SDF and deformation come without gradients, from ``band`` (a NarrowBandGrid: only near the last
-        surface; ``full=True`` forces the whole grid) or from the whole grid when ``band`` is None. With
+        surface) or from the whole grid when ``band`` is None. With
         ``grad=True`` they are re-evaluated with gradients only at the vertices of tets the surface crosses (the
         only ones marching tets reads), so the backward pass costs O(surface), not O(grid). Same mesh as
         ``generator.mesh`` (up to float rounding of the re-evaluation, and the band's stated limits)."""
@@ -880,7 +879,7 @@ class EditSession:
                 grid = g.grid_sdf_deformation(ws_geo.detach(), planes.geo.detach())
                 sdf, deform, empty = grid.sdf[0, :, 0], grid.deformation[0], bool(grid.empty[0])
             else:
-                sdf, deform, empty = band(ws_geo, planes.geo, full=full)
+                sdf, deform, empty = band(ws_geo, planes.geo)
         if grad and not empty:
             idx = None if band is None else band.crossing_vertices(sdf)
             if idx is None:
