@@ -25,7 +25,7 @@ if [ -n "${PROFILE:-}" ]; then  # the edit iteration's phases first (examples/pr
 fi
 echo "$(date -u +%FT%TZ) start ${METHODS:-drag3d,tow3d} ${EVAL_ARGS:-}" >> "$work/calls.txt"
 timeout --signal=INT "${EVAL_SECONDS:-500}" python3 -m tow3d_warp.cli eval --suite default \
-  --methods "${METHODS:-drag3d,tow3d}" --split all --max-iters "${MAX_ITERS:-100}" --device cuda:0 --out "$work" \
+  --methods "${METHODS:-drag3d,tow3d}" --split all --max-iters "${MAX_ITERS:-200}" --device cuda:0 --out "$work" \
   --no-progress ${EVAL_ARGS:-} > "$out/eval_log.txt" 2>&1
 rc=$?
 echo "$(date -u +%FT%TZ) exit $rc" >> "$work/calls.txt"

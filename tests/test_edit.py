@@ -277,3 +277,86 @@ def test_surface_mesh_matches_full_mesh_and_gradients(chair):
     (full.verts * wv).sum().add((full.rgb * wc).sum()).backward()
     (sparse.verts * wv).sum().add((sparse.rgb * wc).sum()).backward()
     torch.testing.assert_close(w2.grad, wg.grad, atol=1e-4 * wg.grad.abs().max().item(), rtol=1e-3)
+
+
+def _track_reference(session, drag, ws_geo, planes_geo, config):
+    """The tracker written handle by handle, one lattice level at a time (the engine's is batched)."""
+    g = session.generator
+    lo, hi = session.bounds()
+    coarse = lattice_offsets(max(1, int(round(config.search_radius / config.search_step))), config.search_step)
+    coarse = coarse[coarse.norm(dim=1) <= config.search_radius + 1e-9]
+    levels = [coarse, lattice_offsets(4, config.search_step / 4), lattice_offsets(4, config.search_step / 16)]
+    out = []
+    for i in range(drag.handles.shape[0]):
+        p = drag.handles[i]
+        for offs in levels:
+            cand = (p[None] + offs.to(p)).clamp(lo, hi)
+            score = (g.sample_features(planes_geo, cand)[0] - drag.feat0[i]).abs().sum(-1)
+            near = g.sdf(ws_geo, cand, planes_geo)[0, :, 0].abs() <= config.surface_band
+            if near.any():
+                score[~near] = math.inf
+            p = cand[int(torch.argmin(score))]
+        out.append(p)
+    return torch.stack(out)
+
+
+def test_batched_tracking_matches_per_handle_reference(chair):
+    s = EditSession(chair, seed=3)
+    v = s.mesh.verts
+    hs = torch.stack([v[v[:, 1].argmax()], v[v[:, 0].argmin()]])
+    s.set_drag(hs, hs + torch.tensor([0.0, 0.03, 0.0]))
+    drag = s._drag
+    ws = s._ws_geo.clone()
+    ws[:, 4:] += 0.05 * torch.randn(ws[:, 4:].shape, generator=torch.Generator().manual_seed(1))  # a changed shape
+    with torch.no_grad():
+        planes = s.generator.synthesize(ws, None).geo
+        cfg = EditConfig(track_project=0)
+        got = s._track_handles(drag, ws, planes, cfg)
+        want = _track_reference(s, drag, ws, planes, cfg)
+        projected = s._track_handles(drag, ws, planes, EditConfig(track_project=2))
+        level = lambda p: (s.generator.sdf(ws, p, planes)[0, :, 0] - drag.sdf0).abs()  # noqa: E731
+        before, after = level(got), level(projected)
+    assert not torch.equal(got, drag.handles0)  # the shape changed, so the handles moved
+    assert torch.allclose(got, want, atol=1e-6), (got, want)
+    # the Newton steps put the tracked handles back on the handle's level set (they started up to the band off it)
+    assert (after < 1e-4).all() and (after < before).all(), (before, after)
+    assert ((projected - got).norm(dim=1) <= 2 * EditConfig().surface_band + 1e-6).all()
+
+
+def test_graphed_synthesis_is_eager_on_cpu(chair):
+    from tow3d_warp.generator.graphs import GraphedSynthesis
+
+    gs = GraphedSynthesis(chair.generator)
+    ws_geo, ws_tex = chair.ws(3)
+    w = ws_geo.clone().requires_grad_(True)
+    got = gs(w, ws_tex)
+    want = chair.generator.synthesize(ws_geo, ws_tex)
+    assert torch.equal(got.geo, want.geo) and torch.equal(got.tex, want.tex)
+    assert gs.stats == {"graphed": 0, "eager": 1, "captures": 0}
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
+def test_graphed_synthesis_matches_eager_on_cuda():
+    from tow3d_warp.generator.graphs import GraphedSynthesis
+
+    model = load_default("chair", device="cuda:0")
+    gen = model.generator
+    gs = GraphedSynthesis(gen)
+    ws_geo, ws_tex = model.ws(3)
+    results = []
+    for step in range(3):  # capture, then replays with new inputs; earlier outputs must stay valid
+        base = ws_geo + 0.01 * step
+        for use_tex in (False, True):
+            w_g = base.clone().requires_grad_(True)
+            w_e = base.clone().requires_grad_(True)
+            got = gs(w_g, ws_tex if use_tex else None)
+            want = gen.synthesize(w_e, ws_tex if use_tex else None)
+            proj = torch.randn(got.geo.shape, device=got.geo.device, generator=torch.Generator("cuda:0").manual_seed(step))
+            (gg,) = torch.autograd.grad((got.geo * proj).sum() + (got.tex.sum() if use_tex else 0), w_g)
+            (ge,) = torch.autograd.grad((want.geo * proj).sum() + (want.tex.sum() if use_tex else 0), w_e)
+            assert torch.allclose(got.geo, want.geo, atol=1e-4)
+            assert torch.allclose(gg, ge, atol=1e-4 * max(1.0, float(ge.abs().max())))
+            results.append((got.geo.detach(), want.geo.detach()))
+    for got, want in results:
+        assert torch.allclose(got, want, atol=1e-4)
+    assert gs.stats["captures"] == 2 and gs.stats["graphed"] == 6 and not gs.disabled

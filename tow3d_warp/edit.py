@@ -160,12 +160,18 @@ class EditConfig:
         patch_radius, patch_spacing: the (2 r1 + 1)^3 lattice around each handle (r1, spacing).
         search_radius, search_step: the tracking window r2 and its coarse lattice step (refined 4x finer).
         surface_band: tracking candidates must have |sdf| <= this (on or near the current surface).
+        track_project: Newton steps that move the tracked handle back onto the surface after the feature match
+            (onto the SDF level set through the initial handle; each at most ``surface_band`` long), so that the
+            tracked handle is a surface point, not one up to ``surface_band`` off it (0: off).
         snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
     Shove globally
         structure, semantic: the two modules (both off = the Drag3D baseline).
         n_structure: m, farthest-point structure points from the drag's initial mesh vertices.
         k_neighbors: the kNN graph of the structure points (paper: 5).
         structure_patch_radius, structure_patch_spacing: the patched feature PF (a 3^3 lattice by default).
+        structure_free_radius: "drag locally": structure points within this distance of a drag's path (the
+            segment from a handle to its target) do not enter L_geo, and the weight ramps from 0 to 1 between
+            one and two radii (0: every structure point counts, as the paper's Eq. 5).
         arap_rounds, arap_iterations, data_weight: structure tracking = ``arap_rounds`` x (project onto the
             new mesh, ``arap_iterations`` local-global ARAP steps with data weight ``data_weight``).
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
@@ -177,6 +183,9 @@ class EditConfig:
         mesh_band: per-iteration mesh extraction re-evaluates the SDF only within this many grid cells of the
             last surface (``generator.band.NarrowBandGrid``); 0 evaluates the whole grid every time.
         mesh_refresh: a whole-grid evaluation at least every this many extractions (and for the last state).
+        cuda_graphs: on a CUDA device, replay the tri-plane synthesis (forward and backward) from CUDA graphs
+            (``generator.graphs.GraphedSynthesis``: checked against the eager network at capture, eager on any
+            failure); no effect on the CPU.
     """
 
     lr: float = 2e-3
@@ -190,6 +199,7 @@ class EditConfig:
     search_radius: float = 0.03
     search_step: float = 0.004
     surface_band: float = 0.01
+    track_project: int = 2
     snap_tolerance: float = 0.03
     structure: bool = True
     semantic: bool = True
@@ -197,6 +207,7 @@ class EditConfig:
     k_neighbors: int = 5
     structure_patch_radius: int = 1
     structure_patch_spacing: float = 0.0156
+    structure_free_radius: float = 0.0
     arap_rounds: int = 1
     arap_iterations: int = 8
     data_weight: float = 1.0
@@ -213,6 +224,7 @@ class EditConfig:
     seed: int = 0
     mesh_band: int = 3
     mesh_refresh: int = 10
+    cuda_graphs: bool = True
 
     def __post_init__(self):
         def pos(name, integer=False, allow_zero=False):
@@ -227,10 +239,10 @@ class EditConfig:
         for name in ("lr", "shove_lr", "step_size", "patch_spacing", "search_radius", "search_step",
                      "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius"):
             pos(name)
-        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep"):
+        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
-                     "mesh_band"):
+                     "mesh_band", "track_project"):
             pos(name, integer=True, allow_zero=True)
         for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh"):
             pos(name, integer=True)
@@ -247,6 +259,8 @@ class EditConfig:
         object.__setattr__(self, "rows", rows)
         if not isinstance(self.structure, bool) or not isinstance(self.semantic, bool):
             raise EditError("EditConfig.structure and EditConfig.semantic must be bools")
+        if not isinstance(self.cuda_graphs, bool):
+            raise EditError(f"EditConfig.cuda_graphs must be a bool, got {self.cuda_graphs!r}")
         if self.keep is not None and not isinstance(self.keep, KeepRegion):
             if isinstance(self.keep, dict):
                 object.__setattr__(self, "keep", KeepRegion.from_dict(self.keep))
@@ -393,6 +407,7 @@ class _Drag:
     planes0: torch.Tensor
     feat0: torch.Tensor  # (n, C) initial handle features
     handles: torch.Tensor  # current tracked handles
+    sdf0: torch.Tensor  # (n,) SDF at the handles on the first shape (the level the tracker projects onto)
     structure0: torch.Tensor | None = None
     structure: torch.Tensor | None = None
     graph: torch.Tensor | None = None
@@ -449,6 +464,7 @@ class EditSession:
         self._mesh_cache: GeneratedMesh | None = None
         self._mesh_banded = False  # whether _mesh_cache came from a narrow-band extraction
         self._band = self._band_key = None
+        self._graphed = None  # GraphedSynthesis, made on the first CUDA run with cuda_graphs
         self.timings: dict[str, float] | None = None  # set to {} to collect per-phase seconds (profile_edit.py)
         self.generator.ensure_tet_grid()
 
@@ -575,9 +591,10 @@ class EditSession:
         with torch.no_grad():
             planes0 = g.synthesize(self._ws_geo, None).geo
             feat0 = g.sample_features(planes0, handles)[0]
+            sdf0 = g.sdf(self._ws_geo, handles, planes0)[0, :, 0]
         drag = _Drag(targets=targets, handles0=handles.clone(), snap=snap, ws_geo0=self._ws_geo.clone(),
                      ws_tex0=self._ws_tex.clone(), mesh0=self.mesh, planes0=planes0, feat0=feat0,
-                     handles=handles.clone())
+                     handles=handles.clone(), sdf0=sdf0)
         self._undo.append((self._ws_geo.clone(), self._ws_tex.clone(), self._mesh_cache))
         return drag
 
@@ -657,6 +674,8 @@ class EditSession:
         def ws_geo_now():
             return torch.cat([prefix, param, suffix], 1)
 
+        synth = self._synthesis_for(config)
+
         patch = lattice_offsets(config.patch_radius, config.patch_spacing, device=dev)
         zero = {"motion": 0.0, "keep": 0.0, "structure": 0.0, "semantic": 0.0}
 
@@ -690,7 +709,7 @@ class EditSession:
             # ---- step 1: drag locally (motion supervision + keep region)
             if planes_next is None:
                 with self._phase("planes"):
-                    planes_geo = g.synthesize(ws_geo_now(), None).geo
+                    planes_geo = synth(ws_geo_now(), None).geo
             else:
                 planes_geo = planes_next.geo
             planes_next = None
@@ -720,7 +739,7 @@ class EditSession:
             if opt_shove is not None:
                 ws_geo = ws_geo_now()
                 with self._phase("planes"):
-                    planes = g.synthesize(ws_geo, self._ws_tex)
+                    planes = synth(ws_geo, self._ws_tex)
                 with self._phase("mesh"):
                     mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
                 shove = ws_geo.new_zeros(())
@@ -755,7 +774,7 @@ class EditSession:
             # computed once, with gradients, and serve the tracking, this state's mesh and the next drag step.
             ws_next = ws_geo_now()
             with self._phase("planes"):
-                planes_next = g.synthesize(ws_next, self._ws_tex)
+                planes_next = synth(ws_next, self._ws_tex)
             with torch.no_grad():
                 new_ws = ws_next.detach().clone()
                 geo_now = planes_next.geo.detach()
@@ -802,7 +821,7 @@ class EditSession:
         """Per-drag references that depend on the config (structure points, embeddings, keep region)."""
         g, dev = self.generator, self.device
         key = ("structure", config.n_structure, config.k_neighbors, config.seed, config.structure_patch_radius,
-               config.structure_patch_spacing)
+               config.structure_patch_spacing, config.structure_free_radius)
         if config.structure and drag.setup.get("structure") != key:
             from .ops import knn
 
@@ -819,6 +838,8 @@ class EditSession:
                 drag.pf0 = g.sample_features(drag.planes0, pts)[0].reshape(s0.shape[0], offs.shape[0], -1)
             drag.setup["structure"] = key
             drag.setup["structure_offsets"] = offs
+            drag.setup["structure_weights"] = _path_falloff(s0, drag.handles0, drag.targets,
+                                                            config.structure_free_radius)
         key = ("semantic", config.encoder, config.n_views, config.view_resolution, config.view_radius,
                config.view_elevation)
         if config.semantic and drag.setup.get("semantic") != key:
@@ -848,6 +869,17 @@ class EditSession:
                 with torch.no_grad():
                     drag.keep_feat0 = g.sample_features(drag.planes0, pts)[0]
             drag.setup["keep"] = key
+
+    def _synthesis_for(self, config: EditConfig):
+        """The tri-plane synthesis of the loop's gradient paths: CUDA-graph replay on a GPU (``cuda_graphs``),
+        the eager network otherwise (``generator.graphs.GraphedSynthesis``; same values and gradients)."""
+        if not config.cuda_graphs or not self._ws_geo.is_cuda:
+            return self.generator.synthesize
+        if self._graphed is None:
+            from .generator.graphs import GraphedSynthesis
+
+            self._graphed = GraphedSynthesis(self.generator)
+        return self._graphed
 
     def _band_for(self, config: EditConfig):
         """The session's NarrowBandGrid for this config (None when ``mesh_band`` is 0)."""
@@ -954,31 +986,74 @@ class EditSession:
         s = drag.structure[:-n_h].detach()
         pts = (s[:, None, :] + offs[None]).reshape(-1, 3)
         pf = self.generator.sample_features(planes_geo, pts)[0].reshape(s.shape[0], offs.shape[0], -1)
-        return (pf - drag.pf0).abs().mean()
+        per_point = (pf - drag.pf0).abs().mean((1, 2))
+        w = drag.setup.get("structure_weights")
+        if w is None:
+            return per_point.mean()
+        return (w * per_point).sum() / w.sum().clamp_min(1e-12)
 
     def _track_handles(self, drag: _Drag, ws_geo: torch.Tensor, planes_geo: torch.Tensor,
                        config: EditConfig) -> torch.Tensor:
+        """Point tracking, all handles at once and without a host synchronisation: three lattice levels (the
+        coarse window of radius ``search_radius``, then 4x and 16x finer 9^3 lattices around the best point),
+        each keeping the candidate nearest to the handle's initial feature among those with |sdf| <=
+        ``surface_band`` (all candidates when none is that near); then ``track_project`` Newton steps onto the
+        surface."""
         g = self.generator
         lo, hi = self.bounds()
-        out = drag.handles.clone()
         coarse = lattice_offsets(max(1, int(round(config.search_radius / config.search_step))), config.search_step,
                                  device=self.device)
         coarse = coarse[coarse.norm(dim=1) <= config.search_radius + 1e-9]
         fine = lattice_offsets(4, config.search_step / 4, device=self.device)
         finer = lattice_offsets(4, config.search_step / 16, device=self.device)
-        for i in range(out.shape[0]):
-            p = out[i]
-            for offs in (coarse, fine, finer):
-                cand = (p[None] + offs).clamp(lo, hi)
-                feat = g.sample_features(planes_geo, cand)[0]
-                score = (feat - drag.feat0[i]).abs().sum(-1)
-                sdf = g.sdf(ws_geo, cand, planes_geo)[0, :, 0]
-                near = sdf.abs() <= config.surface_band
-                if bool(near.any()):
-                    score = torch.where(near, score, torch.full_like(score, math.inf))
-                p = cand[int(torch.argmin(score))]
-            out[i] = p
-        return out
+        p = drag.handles.clone()
+        n = p.shape[0]
+        for offs in (coarse, fine, finer):
+            cand = (p[:, None, :] + offs[None]).clamp(lo, hi)  # (n, K, 3)
+            flat = cand.reshape(-1, 3)
+            feat = g.sample_features(planes_geo, flat)[0].reshape(n, offs.shape[0], -1)
+            score = (feat - drag.feat0[:, None, :]).abs().sum(-1)
+            sdf = g.sdf(ws_geo, flat, planes_geo)[0, :, 0].reshape(n, offs.shape[0])
+            near = sdf.abs() <= config.surface_band
+            near = near | ~near.any(1, keepdim=True)  # no candidate near the surface: all of them
+            score = torch.where(near, score, torch.full_like(score, math.inf))
+            best = score.argmin(1)
+            p = cand[torch.arange(n, device=self.device), best]
+        for _ in range(config.track_project):
+            p = self._project_to_level(ws_geo, planes_geo, p, drag.sdf0, config.surface_band).clamp(lo, hi)
+        return p
+
+    def _project_to_level(self, ws_geo: torch.Tensor, planes_geo: torch.Tensor, p: torch.Tensor,
+                          level: torch.Tensor, max_step: float) -> torch.Tensor:
+        """One Newton step of each point p_i toward the SDF level set sdf = level_i, ``p - (sdf(p) - level) grad /
+        |grad|^2``, no longer than ``max_step`` (points where the gradient vanishes stay). The level is the handle's
+        SDF value on the drag's first shape: the mesh differs from the SDF's zero set by the grid deformation (about
+        1e-3 here), and holding that offset keeps an unchanged shape's handle exactly where it is."""
+        with torch.enable_grad():
+            x = p.detach().clone().requires_grad_(True)
+            sdf = self.generator.sdf(ws_geo.detach(), x, planes_geo.detach())[0, :, 0]
+            (grad,) = torch.autograd.grad(sdf.sum(), x)
+        g2 = (grad * grad).sum(1, keepdim=True)
+        step = -(sdf.detach() - level)[:, None] * grad / g2.clamp_min(1e-12)
+        norm = step.norm(dim=1, keepdim=True)
+        step = torch.where(g2 > 1e-12, step * (max_step / norm.clamp_min(1e-12)).clamp(max=1.0), torch.zeros_like(step))
+        return p + step
+
+
+def _path_falloff(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float):
+    """(m,) weights of ``points`` by their distance d to the nearest drag path (segments start -> end): 0 for
+    d <= radius, rising linearly to 1 at 2 radius. None when ``radius`` is 0 (every point weighs 1)."""
+    if radius <= 0:
+        return None
+    ab = ends - starts  # (n, 3)
+    ap = points[:, None, :] - starts[None]  # (m, n, 3)
+    t = ((ap * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]).clamp(0.0, 1.0)
+    d = (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
+    w = ((d - radius) / radius).clamp(0.0, 1.0)
+    if not bool((w > 0).any()):
+        raise EditError(f"EditConfig.structure_free_radius {radius:g} frees every structure point (the drag path "
+                        f"is within {radius:g} of all of them): use a smaller radius")
+    return w
 
 
 def _fmt(v: torch.Tensor) -> str:

@@ -58,7 +58,7 @@ __all__ = [
 METHOD_ORDER = ("drag3d", "structure-only", "semantic-only", "tow3d")
 RESULTS_FORMAT = "tow3d-eval-results"
 RESULTS_FORMAT_VERSION = 1
-DEFAULT_MAX_ITERS = 100
+DEFAULT_MAX_ITERS = 200  # the paper: "typically 30-200 iterations"
 
 
 class EvalError(ValueError):

@@ -545,10 +545,16 @@ def arap_solve(
 
     d = init.detach().to(f64).contiguous() if init is not None else r64.clone()
     rot = local(d)
-    history = [objective(d, rot)]
-    for _ in range(iterations):
+    # the energy (a kernel and a host synchronisation per iteration) only when it is asked for or decides the stop
+    track = return_energy or tol > 0
+    history = [objective(d, rot)] if track else []
+    for it in range(iterations):
         b = apply_program(_RhsProgram(rhs_data), device, r64, nbr, w64, rot)[0] if k else rhs_data
         d = solve(b, d)
+        if not track:
+            if it + 1 < iterations:
+                rot = local(d)
+            continue
         rot = local(d)
         history.append(objective(d, rot))
         prev = history[-2]
