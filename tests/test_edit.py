@@ -354,9 +354,9 @@ def test_graphed_synthesis_matches_eager_on_cuda():
             proj = torch.randn(got.geo.shape, device=got.geo.device, generator=torch.Generator("cuda:0").manual_seed(step))
             (gg,) = torch.autograd.grad((got.geo * proj).sum() + (got.tex.sum() if use_tex else 0), w_g)
             (ge,) = torch.autograd.grad((want.geo * proj).sum() + (want.tex.sum() if use_tex else 0), w_e)
-            assert torch.allclose(got.geo, want.geo, atol=1e-4)
-            assert torch.allclose(gg, ge, atol=1e-4 * max(1.0, float(ge.abs().max())))
+            assert torch.allclose(got.geo, want.geo, atol=1e-3)
+            assert torch.allclose(gg, ge, atol=1e-3 * max(1.0, float(ge.abs().max())))
             results.append((got.geo.detach(), want.geo.detach()))
     for got, want in results:
-        assert torch.allclose(got, want, atol=1e-4)
+        assert torch.allclose(got, want, atol=1e-3)
     assert gs.stats["captures"] == 2 and gs.stats["graphed"] == 6 and not gs.disabled

@@ -49,13 +49,16 @@ class GraphedSynthesis:
         generator: the GET3DGenerator (its parameters must not require gradients: the graphs compute the
             gradient with respect to ``ws_geo`` only).
         enabled: False makes every call eager.
-        check_tol: largest accepted absolute difference between graph and eager outputs at capture.
+        check_tol: largest accepted difference between graph and eager outputs (and gradients) at capture,
+            relative to their largest magnitude (at least 1). Capture may pick other cuDNN algorithms than the eager
+            calls, so the two differ by float rounding: 1e-4 to 3e-4 was seen on an H100 (tri-plane values of the
+            default models are at most ~1.6), which a first threshold of 1e-4 wrongly refused.
 
     ``stats`` counts graphed and eager calls and captures; ``disabled`` maps a signature to the reason its graph
     was dropped.
     """
 
-    def __init__(self, generator, *, enabled: bool = True, check_tol: float = 1e-4):
+    def __init__(self, generator, *, enabled: bool = True, check_tol: float = 1e-3):
         self.generator = generator
         self.enabled = bool(enabled)
         self.check_tol = float(check_tol)
@@ -116,7 +119,9 @@ class GraphedSynthesis:
             eager_args = [s.detach().clone().requires_grad_(i == 0) for i, s in enumerate(sample)]
             out_e = module(*eager_args)
             (grad_e,) = torch.autograd.grad((out_e * proj).sum(), eager_args[0])
-            err = max(float((out_g - out_e).abs().max()),
+            out_e, grad_e = out_e.detach(), grad_e.detach()
+            # relative to the largest magnitude: the graph's kernels may pick other convolution algorithms
+            err = max(float((out_g - out_e).abs().max()) / max(1.0, float(out_e.abs().max())),
                       float((grad_g - grad_e).abs().max()) / max(1.0, float(grad_e.abs().max())))
             if not err <= self.check_tol:
                 raise RuntimeError(f"graph replay differs from the eager synthesis by {err:.3g}")
