@@ -303,6 +303,45 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "was written with other settings (max_iters 2 there, 3 here)" in err
 
+    # 4) the two methods' entries as if run in two processes, merged back into one folder
+    import shutil
+
+    parts = {}
+    for method in ("drag3d", "tow3d"):
+        d = tmp_path / f"part_{method}"
+        shutil.copytree(out, d)
+        part = json.loads((d / "results.json").read_text())
+        part["entries"] = {k: e for k, e in part["entries"].items() if k.endswith("/" + method)}
+        (d / "results.json").write_text(json.dumps(part))
+        parts[method] = d
+    merged = tmp_path / "merged"
+    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["drag3d"]),
+                                           "--merge-from", str(parts["tow3d"])]) == 0
+    assert "2 entries merged from 2 folder(s), 2 in all" in capsys.readouterr().out
+    m = json.loads((merged / "results.json").read_text())
+    assert len(m["runs"]) == 2 * len(again["runs"])
+    for key, e in again["entries"].items():
+        shift = 0 if key.endswith("/drag3d") else len(again["runs"])
+        assert m["entries"][key] == {**e, "run": e["run"] + shift}
+    assert (merged / "latents" / "car-t01__tow3d.pt").is_file() and (merged / "report.md").is_file()
+    # merging the same entries again adds nothing; other settings or other results are refused, nothing written
+    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["tow3d"])]) == 0
+    assert "0 entries merged from 1 folder(s), 2 in all" in capsys.readouterr().out
+    before = (merged / "results.json").read_text()
+    bad = json.loads((parts["tow3d"] / "results.json").read_text())
+    bad["entries"]["car-t01/tow3d"]["iterations"] = 99
+    (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
+    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["tow3d"])]) == 2
+    assert "entry 'car-t01/tow3d' is in" in capsys.readouterr().err
+    bad["settings"]["max_iters"] = 7
+    (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
+    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["tow3d"])]) == 2
+    err = capsys.readouterr().err
+    assert "was run with other settings than" in err and "(differ: max_iters)" in err
+    assert (merged / "results.json").read_text() == before
+    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(tmp_path / "nope")]) == 2
+    assert f"--merge-from {tmp_path / 'nope'}: no results.json there" in capsys.readouterr().err
+
 
 def test_eval_ground_truth_task(tmp_path):
     out = tmp_path / "gt"

@@ -3,6 +3,7 @@
     tow3d eval --suite default --methods drag3d,tow3d,structure-only,semantic-only --out reports/full
     tow3d eval --categories chair --limit 1 --methods drag3d,tow3d --max-iters 5 --out reports/quick
     tow3d eval --out reports/full --report-only          # rewrite the report from results.json
+    tow3d eval --out reports/full --merge-from reports/part_a --merge-from reports/part_b   # join split runs
 
 Exit status: 0 when every selected entry is in results.json and the report is written (edits that failed, e.g.
 diverged, are results and are listed in the report), 2 for bad input (nothing runs), 130 when interrupted (the
@@ -63,6 +64,10 @@ def _parser() -> _Parser:
     p.add_argument("--lpips-weights", default=None, help="a local LPIPS-AlexNet state dict: adds real LPIPS")
     p.add_argument("--fid-weights", default=None, help="a local TorchScript Inception feature network: adds FID")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--merge-from", action="append", default=[], metavar="DIR",
+                   help="merge the entries of another result folder (same suite, settings and models) into --out "
+                        "and rewrite the report; repeatable; runs no edits (for runs split over processes or "
+                        "machines)")
     return p
 
 
@@ -155,7 +160,19 @@ def _main(p, args, argv) -> int:
         if rp.suffix.lower() != ".md":
             raise _UsageError(f"--report {rp}: the report is markdown, give a .md path")
         _check_out(rp.parent if str(rp.parent) else Path("."))
-    if args.report_only:
+    if args.merge_from:
+        from .runner import merge_results
+
+        for d in args.merge_from:
+            if not (Path(d) / "results.json").is_file():
+                raise _UsageError(f"--merge-from {d}: no results.json there")
+        _check_out(out)
+        try:
+            store, added = merge_results(out, args.merge_from)
+        except EvalError as exc:
+            raise _UsageError(str(exc)) from None
+        print(f"{store.path}: {added} entries merged from {len(args.merge_from)} folder(s), {len(store.entries)} in all")
+    if args.report_only or args.merge_from:
         from .report import write_report
 
         try:

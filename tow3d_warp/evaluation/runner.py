@@ -51,6 +51,7 @@ __all__ = [
     "ResultsStore",
     "device_description",
     "entry_key",
+    "merge_results",
     "run_evaluation",
 ]
 
@@ -597,6 +598,75 @@ def run_evaluation(settings: EvalSettings, *, argv=None, report_path=None, log=N
     report = write_report(store, settings, suite, runner=runner, report_path=report_path, log=log)
     return {"results": store.path, "report": report, "done": len(store.entries), "ran": ran, "failed": failed,
             "interrupted": False}
+
+
+_ASSET_DIRS = ("latents", "previews", "renders", "cache")
+
+
+def merge_results(out, sources) -> tuple[ResultsStore, int]:
+    """Merge the entries of other result folders (runs split over processes or machines, e.g. one per method)
+    into ``out`` (created from the first source when it has no results.json). Every source must have been run
+    on the same suite (digest) with the same result-changing settings and models as ``out``; an entry present in
+    two places with different contents is refused. The sources' runs are appended (their entries' ``run``
+    indices shifted to match) and their files under latents/, previews/, renders/ and cache/ copied where ``out``
+    has no file of that name. Nothing is written when a check fails. Returns (store, entries added)."""
+    import shutil
+
+    out = Path(out)
+    srcs = [ResultsStore.read(Path(d) / "results.json") for d in sources]
+    if not srcs:
+        raise EvalError("nothing to merge: give at least one result folder")
+    target_path = out / "results.json"
+    if target_path.exists():
+        store = ResultsStore.read(target_path)
+    else:
+        store = ResultsStore(target_path, dict(srcs[0].header), {}, [])
+    entries, runs, models = dict(store.entries), list(store.runs), dict(store.header.get("models") or {})
+    added = 0
+    for src in srcs:
+        a, b = store.header, src.header
+        if (a.get("suite") or {}).get("digest") != (b.get("suite") or {}).get("digest"):
+            raise EvalError(f"{src.path}: was run on another suite (digest "
+                            f"{str((b.get('suite') or {}).get('digest'))[:12]}) than {target_path} "
+                            f"({str((a.get('suite') or {}).get('digest'))[:12]})")
+        if a.get("settings") != b.get("settings"):
+            diff = [k for k in sorted(set(a.get("settings") or {}) | set(b.get("settings") or {}))
+                    if (a.get("settings") or {}).get(k) != (b.get("settings") or {}).get(k)]
+            raise EvalError(f"{src.path}: was run with other settings than {target_path} (differ: "
+                            f"{', '.join(diff)})")
+        for cat, sha in (b.get("models") or {}).items():
+            if models.get(cat) not in (None, sha):
+                raise EvalError(f"{src.path}: its {cat} entries come from another {cat} model (sha256 {sha[:12]}, "
+                                f"{target_path} has {models[cat][:12]})")
+            models[cat] = sha
+        offset = len(runs)
+        runs.extend(src.runs)
+        for key, e in src.entries.items():
+            e = {**e, "run": e["run"] + offset} if isinstance(e.get("run"), int) else dict(e)
+            if key in entries:
+                same = {k: v for k, v in entries[key].items() if k != "run"} == \
+                    {k: v for k, v in e.items() if k != "run"}
+                if not same:
+                    raise EvalError(f"entry {key!r} is in {src.path} and already in {target_path} with other "
+                                    f"results; merge one of them only")
+                continue
+            entries[key] = e
+            added += 1
+    out.mkdir(parents=True, exist_ok=True)
+    for src, folder in zip(srcs, sources):
+        for sub in _ASSET_DIRS:
+            base = Path(folder) / sub
+            if not base.is_dir():
+                continue
+            for f in base.rglob("*"):
+                dest = out / sub / f.relative_to(base)
+                if f.is_file() and not dest.exists():
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(f, dest)
+    store.header = {**store.header, "models": models}
+    store.entries, store.runs, store.extra = entries, runs, {}
+    store.save()
+    return store, added
 
 
 def _asdict(s: EvalSettings) -> dict:
