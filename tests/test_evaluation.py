@@ -310,37 +310,60 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     for method in ("drag3d", "tow3d"):
         d = tmp_path / f"part_{method}"
         shutil.copytree(out, d)
+        other = "tow3d" if method == "drag3d" else "drag3d"
+        for f in d.rglob(f"car-t01__{other}.*"):  # each part holds only its own entry's files
+            f.unlink()
         part = json.loads((d / "results.json").read_text())
         part["entries"] = {k: e for k, e in part["entries"].items() if k.endswith("/" + method)}
+        if method == "tow3d":  # another run history: a run of its own first, the entry's index shifted
+            part["runs"] = [{"started": "elsewhere", "ran": 0}] + part["runs"]
+            part["entries"]["car-t01/tow3d"]["run"] += 1
         (d / "results.json").write_text(json.dumps(part))
         parts[method] = d
     merged = tmp_path / "merged"
-    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["drag3d"]),
-                                           "--merge-from", str(parts["tow3d"])]) == 0
-    assert "2 entries merged from 2 folder(s), 2 in all" in capsys.readouterr().out
+    (merged / "latents").mkdir(parents=True)
+    (merged / "latents" / "car-t01__tow3d.pt").write_bytes(b"leftover of an interrupted run")
+    merge = lambda *dirs: eval_main(_args(merged)[:-2] + ["--out", str(merged)]  # noqa: E731
+                                    + [x for d in dirs for x in ("--merge-from", str(d))])
+    assert merge(parts["drag3d"], parts["tow3d"], parts["tow3d"]) == 0
+    assert "2 entries merged from 3 folder(s), 2 in all" in capsys.readouterr().out
     m = json.loads((merged / "results.json").read_text())
-    assert len(m["runs"]) == 2 * len(again["runs"])
+    assert len(m["runs"]) == 2  # only the runs the two entries came from
     for key, e in again["entries"].items():
-        shift = 0 if key.endswith("/drag3d") else len(again["runs"])
-        assert m["entries"][key] == {**e, "run": e["run"] + shift}
-    assert (merged / "latents" / "car-t01__tow3d.pt").is_file() and (merged / "report.md").is_file()
-    # merging the same entries again adds nothing; other settings or other results are refused, nothing written
-    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["tow3d"])]) == 0
-    assert "0 entries merged from 1 folder(s), 2 in all" in capsys.readouterr().out
+        got = m["entries"][key]
+        assert {k: v for k, v in got.items() if k != "run"} == {k: v for k, v in e.items() if k != "run"}
+        assert m["runs"][got["run"]] == again["runs"][e["run"]]
+    for method in ("drag3d", "tow3d"):  # each entry's files, the stale one replaced
+        for sub, ext in (("latents", "pt"), ("renders", "pt"), ("previews", "png")):
+            f = f"{sub}/car-t01__{method}.{ext}"
+            assert (merged / f).read_bytes() == (out / f).read_bytes(), f
+    assert (merged / "renders" / "car-t01__original.pt").is_file() and (merged / "report.md").is_file()
+    # merging again, or the folder into itself, adds nothing (no entries, no runs)
+    assert merge(parts["tow3d"], merged) == 0
+    assert "0 entries merged from 2 folder(s), 2 in all" in capsys.readouterr().out
+    assert json.loads((merged / "results.json").read_text())["runs"] == m["runs"]
+    # other results, other settings, another model: refused, nothing written
     before = (merged / "results.json").read_text()
     bad = json.loads((parts["tow3d"] / "results.json").read_text())
     bad["entries"]["car-t01/tow3d"]["iterations"] = 99
     (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
-    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["tow3d"])]) == 2
+    assert merge(parts["tow3d"]) == 2
     assert "entry 'car-t01/tow3d' is in" in capsys.readouterr().err
+    bad["models"]["car"] = "0" * 64
+    (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
+    assert merge(parts["tow3d"]) == 2
+    assert "its car entries come from another car model (sha256 000000000000" in capsys.readouterr().err
     bad["settings"]["max_iters"] = 7
     (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
-    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(parts["tow3d"])]) == 2
+    assert merge(parts["tow3d"]) == 2
     err = capsys.readouterr().err
     assert "was run with other settings than" in err and "(differ: max_iters)" in err
     assert (merged / "results.json").read_text() == before
-    assert eval_main(_args(merged)[:-2] + ["--out", str(merged), "--merge-from", str(tmp_path / "nope")]) == 2
+    assert merge(tmp_path / "nope") == 2
     assert f"--merge-from {tmp_path / 'nope'}: no results.json there" in capsys.readouterr().err
+    # the report needs the run's settings (it recomputes FD from the renders at them)
+    assert eval_main(_args(merged, "--report-only", "--views", "3")) == 2
+    assert "was run with other settings (n_views 2 there, 3 here); give the run's flags" in capsys.readouterr().err
 
 
 def test_eval_ground_truth_task(tmp_path):

@@ -878,7 +878,12 @@ class EditSession:
         if self._graphed is None:
             from .generator.graphs import GraphedSynthesis
 
-            self._graphed = GraphedSynthesis(self.generator)
+            # one per generator, shared by its sessions (the evaluation makes a session per edit; a capture costs
+            # warm-up runs and a check)
+            self._graphed = getattr(self.generator, "_graphed_synthesis", None)
+            if self._graphed is None:
+                self._graphed = GraphedSynthesis(self.generator)
+                self.generator._graphed_synthesis = self._graphed
         return self._graphed
 
     def _band_for(self, config: EditConfig):

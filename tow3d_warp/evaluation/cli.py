@@ -160,12 +160,25 @@ def _main(p, args, argv) -> int:
         if rp.suffix.lower() != ".md":
             raise _UsageError(f"--report {rp}: the report is markdown, give a .md path")
         _check_out(rp.parent if str(rp.parent) else Path("."))
-    if args.merge_from:
-        from .runner import merge_results
-
+    if args.merge_from or args.report_only:
+        # the report recomputes FD from the entries' renders at these settings: they must be the run's
         for d in args.merge_from:
             if not (Path(d) / "results.json").is_file():
                 raise _UsageError(f"--merge-from {d}: no results.json there")
+        first = out / "results.json"
+        if not first.is_file() and args.merge_from:
+            first = Path(args.merge_from[0]) / "results.json"
+        try:
+            was = ResultsStore.read(first).header.get("settings") or {}
+        except EvalError as exc:
+            raise _UsageError(str(exc)) from None
+        if was != settings.key():
+            diff = [f"{k} {was.get(k)!r} there, {settings.key().get(k)!r} here"
+                    for k in sorted(set(was) | set(settings.key())) if was.get(k) != settings.key().get(k)]
+            raise _UsageError(f"{first}: was run with other settings ({'; '.join(diff)}); give the run's flags")
+    if args.merge_from:
+        from .runner import merge_results
+
         _check_out(out)
         try:
             store, added = merge_results(out, args.merge_from)

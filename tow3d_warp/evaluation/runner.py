@@ -603,27 +603,48 @@ def run_evaluation(settings: EvalSettings, *, argv=None, report_path=None, log=N
 _ASSET_DIRS = ("latents", "previews", "renders", "cache")
 
 
+def _copy_atomic(src: Path, dest: Path) -> None:
+    import shutil
+
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    try:
+        shutil.copy2(src, tmp)
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def merge_results(out, sources) -> tuple[ResultsStore, int]:
     """Merge the entries of other result folders (runs split over processes or machines, e.g. one per method)
     into ``out`` (created from the first source when it has no results.json). Every source must have been run
     on the same suite (digest) with the same result-changing settings and models as ``out``; an entry present in
-    two places with different contents is refused. The sources' runs are appended (their entries' ``run``
-    indices shifted to match) and their files under latents/, previews/, renders/ and cache/ copied where ``out``
-    has no file of that name. Nothing is written when a check fails. Returns (store, entries added)."""
-    import shutil
-
+    two places with different contents is refused, and nothing is written when a check fails. For each entry
+    added, the runs it came from are appended (indices remapped) and its files (``<task>__<method>.*`` under
+    latents/, previews/, renders/ and cache/emb/) are copied over whatever ``out`` holds under that name (leftovers
+    of an interrupted run there); shared files (the originals' renders, the FD reference sets) are copied where
+    ``out`` has none. Sources that are ``out`` itself or repeat an earlier source are skipped. Returns (store,
+    entries added)."""
     out = Path(out)
-    srcs = [ResultsStore.read(Path(d) / "results.json") for d in sources]
-    if not srcs:
-        raise EvalError("nothing to merge: give at least one result folder")
     target_path = out / "results.json"
+    seen = {out.resolve()}
+    folders = []
+    for d in sources:
+        r = Path(d).resolve()
+        if r not in seen:
+            seen.add(r)
+            folders.append(Path(d))
+    srcs = [ResultsStore.read(d / "results.json") for d in folders]
     if target_path.exists():
         store = ResultsStore.read(target_path)
-    else:
+    elif srcs:
         store = ResultsStore(target_path, dict(srcs[0].header), {}, [])
+    else:
+        raise EvalError("nothing to merge: give at least one result folder other than --out")
     entries, runs, models = dict(store.entries), list(store.runs), dict(store.header.get("models") or {})
-    added = 0
-    for src in srcs:
+    added: list[tuple[Path, str]] = []  # (source folder, file stem) of every entry taken
+    for src, folder in zip(srcs, folders):
         a, b = store.header, src.header
         if (a.get("suite") or {}).get("digest") != (b.get("suite") or {}).get("digest"):
             raise EvalError(f"{src.path}: was run on another suite (digest "
@@ -639,10 +660,8 @@ def merge_results(out, sources) -> tuple[ResultsStore, int]:
                 raise EvalError(f"{src.path}: its {cat} entries come from another {cat} model (sha256 {sha[:12]}, "
                                 f"{target_path} has {models[cat][:12]})")
             models[cat] = sha
-        offset = len(runs)
-        runs.extend(src.runs)
+        run_map: dict[int, int] = {}
         for key, e in src.entries.items():
-            e = {**e, "run": e["run"] + offset} if isinstance(e.get("run"), int) else dict(e)
             if key in entries:
                 same = {k: v for k, v in entries[key].items() if k != "run"} == \
                     {k: v for k, v in e.items() if k != "run"}
@@ -650,23 +669,36 @@ def merge_results(out, sources) -> tuple[ResultsStore, int]:
                     raise EvalError(f"entry {key!r} is in {src.path} and already in {target_path} with other "
                                     f"results; merge one of them only")
                 continue
+            e = dict(e)
+            r = e.get("run")
+            if isinstance(r, int) and 0 <= r < len(src.runs):
+                if r not in run_map:
+                    run_map[r] = len(runs)
+                    runs.append(src.runs[r])
+                e["run"] = run_map[r]
             entries[key] = e
-            added += 1
+            added.append((folder, _file_stem(e["task"], e["method"]) if "task" in e and "method" in e else None))
+    # every check passed: write the files, then the results
     out.mkdir(parents=True, exist_ok=True)
-    for src, folder in zip(srcs, sources):
+    for folder, stem in added:
+        if stem is None:
+            continue
+        for sub in ("latents", "previews", "renders", "cache/emb"):
+            for f in (folder / sub).glob(f"{stem}.*"):
+                if f.is_file():
+                    _copy_atomic(f, out / sub / f.name)
+    for folder in {f for f, _ in added}:
         for sub in _ASSET_DIRS:
-            base = Path(folder) / sub
-            if not base.is_dir():
-                continue
-            for f in base.rglob("*"):
-                dest = out / sub / f.relative_to(base)
-                if f.is_file() and not dest.exists():
-                    dest.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(f, dest)
+            base = folder / sub
+            if base.is_dir():
+                for f in base.rglob("*"):
+                    dest = out / sub / f.relative_to(base)
+                    if f.is_file() and not dest.exists():
+                        _copy_atomic(f, dest)
     store.header = {**store.header, "models": models}
-    store.entries, store.runs, store.extra = entries, runs, {}
+    store.entries, store.runs = entries, runs
     store.save()
-    return store, added
+    return store, len(added)
 
 
 def _asdict(s: EvalSettings) -> dict:

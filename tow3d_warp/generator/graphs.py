@@ -49,13 +49,16 @@ class GraphedSynthesis:
         generator: the GET3DGenerator (its parameters must not require gradients: the graphs compute the
             gradient with respect to ``ws_geo`` only).
         enabled: False makes every call eager.
-        check_tol: largest accepted difference between graph and eager outputs (and gradients) at capture,
-            relative to their largest magnitude (at least 1). Capture may pick other cuDNN algorithms than the eager
-            calls, so the two differ by float rounding: 1e-4 to 3e-4 was seen on an H100 (tri-plane values of the
-            default models are at most ~1.6), which a first threshold of 1e-4 wrongly refused.
+        check_tol: largest accepted difference between graph and eager outputs (and gradients) at capture, on
+            a probe input other than the capture sample, relative to their largest magnitude (at least 1; the
+            default models' tri-plane values are at most ~1.6). Float rounding differs between the two (other
+            convolution algorithms, TF32): a first version of this check, which by mistake compared two replays
+            of the graph, already saw 1e-4 to 3e-4 between replays on an H100.
 
-    ``stats`` counts graphed and eager calls and captures; ``disabled`` maps a signature to the reason its graph
-    was dropped.
+    ``stats`` counts graphed and eager calls and captures; ``check_errors`` holds each capture's measured
+    difference; ``disabled`` maps a signature to the reason its graph was dropped. The graphs' gradient buffers
+    are static too: ``param.grad`` may alias one until the next backward, which the edit loop's step-then-
+    ``zero_grad(set_to_none=True)`` order makes safe.
     """
 
     def __init__(self, generator, *, enabled: bool = True, check_tol: float = 1e-3):
@@ -64,6 +67,7 @@ class GraphedSynthesis:
         self.check_tol = float(check_tol)
         self._graphs: dict[tuple, object] = {}
         self.disabled: dict[tuple, str] = {}
+        self.check_errors: dict[tuple, float] = {}  # relative graph-vs-eager difference measured at each capture
         self.stats = {"graphed": 0, "eager": 0, "captures": 0}
 
     def _key(self, ws_geo: torch.Tensor, ws_tex: torch.Tensor | None):
@@ -102,27 +106,32 @@ class GraphedSynthesis:
         return TriPlanes(planes[0], planes[1] if planes.shape[0] > 1 else None)
 
     def _capture(self, key, ws_geo: torch.Tensor, ws_tex: torch.Tensor | None):
-        module = _Synth(self.generator, ws_tex is not None)
+        with_tex = ws_tex is not None
         sample = [ws_geo.detach().clone().requires_grad_(True)]
-        if ws_tex is not None:
+        if with_tex:
             sample.append(ws_tex.detach().clone())
         try:
-            fn = torch.cuda.make_graphed_callables(module, tuple(sample))
-            self.stats["captures"] += 1
-            # check against the eager network: value and the gradient of a fixed random projection
-            probe_args = [s.detach().clone().requires_grad_(i == 0) for i, s in enumerate(sample)]
-            out_g = fn(*probe_args)
-            proj = torch.randn(out_g.shape, generator=torch.Generator(device=out_g.device).manual_seed(0),
-                               device=out_g.device, dtype=out_g.dtype)
-            (grad_g,) = torch.autograd.grad((out_g * proj).sum(), probe_args[0])
-            out_g = out_g.detach().clone()
-            eager_args = [s.detach().clone().requires_grad_(i == 0) for i, s in enumerate(sample)]
-            out_e = module(*eager_args)
-            (grad_e,) = torch.autograd.grad((out_e * proj).sum(), eager_args[0])
+            # the reference: a module of its own (make_graphed_callables replaces the forward of the module it is
+            # given, so calling that one afterwards would replay the graph), on a probe input that differs from
+            # the capture sample (a graph that froze its inputs would pass a check on the sample itself)
+            gen = torch.Generator(device=ws_geo.device).manual_seed(0)
+            probe = [sample[0].detach() + 0.01 * torch.randn(sample[0].shape, generator=gen, device=ws_geo.device,
+                                                             dtype=ws_geo.dtype)] + sample[1:]
+            eager_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
+            out_e = _Synth(self.generator, with_tex)(*eager_in)
+            proj = torch.randn(out_e.shape, generator=gen, device=out_e.device, dtype=out_e.dtype)
+            (grad_e,) = torch.autograd.grad((out_e * proj).sum(), eager_in[0])
             out_e, grad_e = out_e.detach(), grad_e.detach()
-            # relative to the largest magnitude: the graph's kernels may pick other convolution algorithms
+
+            fn = torch.cuda.make_graphed_callables(_Synth(self.generator, with_tex), tuple(sample))
+            self.stats["captures"] += 1
+            graph_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
+            out_g = fn(*graph_in)
+            (grad_g,) = torch.autograd.grad((out_g * proj).sum(), graph_in[0])
+            out_g, grad_g = out_g.detach().clone(), grad_g.detach().clone()  # static buffers: the next replay reuses them
             err = max(float((out_g - out_e).abs().max()) / max(1.0, float(out_e.abs().max())),
                       float((grad_g - grad_e).abs().max()) / max(1.0, float(grad_e.abs().max())))
+            self.check_errors[key] = err
             if not err <= self.check_tol:
                 raise RuntimeError(f"graph replay differs from the eager synthesis by {err:.3g}")
         except Exception as exc:  # noqa: BLE001 - any capture failure falls back to the eager path
