@@ -400,9 +400,10 @@ def _truncate_log(path: Path, step: int) -> None:
                 keep.append(line)
         except json.JSONDecodeError:
             continue
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(k + "\n" for k in keep))
-    os.replace(tmp, path)
+    from .export import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(k + "\n" for k in keep))
 
 
 class _Progress:

@@ -33,7 +33,6 @@ import dataclasses
 import datetime as _dt
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from pathlib import Path
 
 import torch
 
+from ..export import atomic_path
 from .suite import CATEGORIES, Suite, SuiteTask, load_suite
 
 __all__ = [
@@ -197,13 +197,8 @@ class ResultsStore:
 
     def save(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}")
-        try:
+        with atomic_path(self.path) as tmp:
             tmp.write_text(json.dumps(_jsonable(self.to_dict()), indent=1) + "\n")
-            os.replace(tmp, self.path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
 
     def put(self, key: str, entry: dict) -> None:
         self.entries[key] = entry
@@ -607,13 +602,8 @@ def _copy_atomic(src: Path, dest: Path) -> None:
     import shutil
 
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-    try:
+    with atomic_path(dest) as tmp:
         shutil.copy2(src, tmp)
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def merge_results(out, sources) -> tuple[ResultsStore, int]:

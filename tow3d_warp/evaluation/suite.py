@@ -434,10 +434,11 @@ def _sha256(path: Path) -> str:
 
 
 def _write_json(path: Path, obj) -> None:
+    from ..export import atomic_path
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1) + "\n")
 
 
 def _select_seeds(fractions: dict[int, float]) -> tuple[list[int], list[int]]:

@@ -153,14 +153,11 @@ class TrainedModel:
 
 
 def _atomic_save(obj, path: Path) -> None:
+    from ..export import atomic_path
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def model_dict(generator: GET3DGenerator, *, category: str, codes_geo: torch.Tensor, codes_tex: torch.Tensor,
