@@ -360,3 +360,42 @@ def test_graphed_synthesis_matches_eager_on_cuda():
     for got, want in results:
         assert torch.allclose(got, want, atol=1e-3)
     assert gs.stats["captures"] == 2 and gs.stats["graphed"] == 6 and not gs.disabled
+
+
+def test_structure_free_radius_weights(chair):
+    from tow3d_warp.edit import _path_falloff
+
+    g = torch.Generator().manual_seed(4)
+    pts = torch.rand(200, 3, generator=g) - 0.5
+    starts = torch.tensor([[0.0, 0.3, 0.0], [-0.2, -0.4, 0.1]])
+    ends = starts + torch.tensor([[0.0, 0.1, -0.05], [0.0, 0.0, 0.08]])
+    r = 0.12
+    w = _path_falloff(pts, starts, ends, r)
+    # independent reference: distance to each segment from a dense sampling of it, in float64 numpy
+    t = np.linspace(0.0, 1.0, 20001)
+    seg = starts.double().numpy()[:, None, :] + t[None, :, None] * (ends - starts).double().numpy()[:, None, :]
+    d = np.sqrt(((pts.double().numpy()[:, None, None, :] - seg[None]) ** 2).sum(-1)).min(-1).min(-1)
+    assert np.allclose(w.numpy(), np.clip((d - r) / r, 0.0, 1.0), atol=1e-4)
+    assert (w == 0).any() and (w == 1).any() and ((w > 0) & (w < 1)).any()
+    assert _path_falloff(pts, starts, ends, 0.0) is None
+    with pytest.raises(EditError, match=r"structure_free_radius 5 frees every structure point"):
+        _path_falloff(pts, starts, ends, 5.0)
+    # in the engine: freed structure points do not enter L_geo
+    s = EditSession(chair, seed=3)
+    h, t_ = _top_handle(s)
+    s.set_drag(h[None], t_[None])
+    cfg = EditConfig(structure=True, semantic=False, n_structure=64, structure_free_radius=0.1)
+    s._prepare(s._drag, cfg, None)
+    w = s._drag.setup["structure_weights"]
+    assert w is not None and (w == 0).any() and (w > 0).any()
+    with torch.no_grad():
+        planes = s.generator.synthesize(s._ws_geo, None).geo
+        drag = s._drag
+        base = float(s._structure_loss(drag, planes, cfg))
+        freed = int((w == 0).nonzero()[0])
+        drag.pf0 = drag.pf0.clone()
+        drag.pf0[freed] += 1.0  # a large feature change at a freed point
+        assert float(s._structure_loss(drag, planes, cfg)) == pytest.approx(base, abs=1e-7)
+        kept = int((w == 1).nonzero()[0])
+        drag.pf0[kept] += 1.0
+        assert float(s._structure_loss(drag, planes, cfg)) > base + 1e-3
