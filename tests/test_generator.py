@@ -254,6 +254,8 @@ def test_point_outputs(golden, G, golden_planes, own_planes, sampler):
             g = G.sdf_deformation(golden["ws_geo"], golden["points"], own_planes.geo)
             assert torch.equal(g.sdf, q.sdf) and torch.equal(g.deformation_raw, q.deformation_raw)
             assert torch.equal(G.sdf(golden["ws_geo"], golden["points"], own_planes.geo), q.sdf)
+            feat = G.sample_features(own_planes.geo, golden["points"])
+            assert torch.equal(G.sdf_from_features(golden["ws_geo"], feat), q.sdf)
             # psi 0.7, planes synthesised inside query()
             q7 = G.query(golden["ws_geo_psi07"], golden["ws_tex_psi07"], golden["points"])
             for k in POINT_KEYS:
@@ -560,6 +562,8 @@ def test_input_validation(golden, G):
         G.synthesize(golden["ws_geo"], golden["ws_tex"][:1])
     with pytest.raises(ValueError, match=r"planes_geo must have shape \(1, 3, 64, 64, 32\)"):
         G.sdf(golden["ws_geo"][:1], golden["points"], torch.zeros(2, 3, 64, 64, 32))
+    with pytest.raises(ValueError, match=r"features must have shape \(2, N, 32\), got \(2, 5, 16\)"):
+        G.sdf_from_features(golden["ws_geo"], torch.zeros(2, 5, 16))
     with pytest.raises(TypeError, match="planes_tex must be a torch.Tensor"):
         G.rgb(golden["ws_tex"], golden["points"], None)
     with pytest.raises(TypeError, match="config must be a GeneratorConfig"):

@@ -1016,9 +1016,9 @@ class EditSession:
         for offs in (coarse, fine, finer):
             cand = (p[:, None, :] + offs[None]).clamp(lo, hi)  # (n, K, 3)
             flat = cand.reshape(-1, 3)
-            feat = g.sample_features(planes_geo, flat)[0].reshape(n, offs.shape[0], -1)
-            score = (feat - drag.feat0[:, None, :]).abs().sum(-1)
-            sdf = g.sdf(ws_geo, flat, planes_geo)[0, :, 0].reshape(n, offs.shape[0])
+            feat = g.sample_features(planes_geo, flat)  # (1, n K, C), also the SDF's input
+            score = (feat[0].reshape(n, offs.shape[0], -1) - drag.feat0[:, None, :]).abs().sum(-1)
+            sdf = g.sdf_from_features(ws_geo, feat)[0, :, 0].reshape(n, offs.shape[0])
             near = sdf.abs() <= config.surface_band
             near = near | ~near.any(1, keepdim=True)  # no candidate near the surface: all of them
             score = torch.where(near, score, torch.full_like(score, math.inf))

@@ -470,8 +470,18 @@ class GET3DGenerator(nn.Module):
         if planes_geo is None:
             planes_geo = self.synthesize(ws_geo, None).geo
         self._check_planes("planes_geo", planes_geo, ws_geo.shape[0])
-        feat = self.sample_features(planes_geo, points)
-        return self._g.mlp_synthesis_sdf(feat, ws_geo[:, cfg.num_ws_geo_triplane:])
+        return self.sdf_from_features(ws_geo, self.sample_features(planes_geo, points))
+
+    def sdf_from_features(self, ws_geo: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """SDF from already sampled geometry features (``sample_features``' output, (B, N, P)): ws_geo (B, num_ws_geo,
+        w_dim) -> (B, N, 1). For callers that need both the features and the SDF at the same points."""
+        cfg = self._config
+        ws_geo = self._check_ws("ws_geo", ws_geo, cfg.num_ws_geo)
+        if not isinstance(features, torch.Tensor) or features.dim() != 3 or features.shape[0] != ws_geo.shape[0] \
+                or features.shape[2] != cfg.plane_channels:
+            raise ValueError(f"features must have shape ({ws_geo.shape[0]}, N, {cfg.plane_channels}), got "
+                             f"{tuple(getattr(features, 'shape', ()))}")
+        return self._g.mlp_synthesis_sdf(features, ws_geo[:, cfg.num_ws_geo_triplane:])
 
     def texture_features(self, ws_tex: torch.Tensor, points: torch.Tensor, planes_tex: torch.Tensor) -> torch.Tensor:
         """Texture features: ws_tex (B, num_ws_tex, w_dim), points (N, 3)/(B, N, 3), planes_tex (B, 3, R, R, P)
