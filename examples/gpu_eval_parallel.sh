@@ -6,32 +6,47 @@
 # machine, or one that carries reports/${NAME}_<method>, picks up where it stopped); all folders are packed into
 # $OUT/eval_$NAME.tgz.partNN. Merge them with `tow3d eval --merge-from DIR ... --out reports/NAME --report-only`.
 #   NAME=v2 METHODS=drag3d,structure-only,semantic-only,tow3d EVAL_SECONDS=540 bash examples/gpu_eval_parallel.sh
+# JOBS splits the work by task instead: ';'-separated METHOD@TASKS (TASKS as `tow3d eval --tasks`, fnmatch patterns),
+# one process each, into /tmp/eval/${NAME}_<method>_<job number>, e.g.
+#   NAME=v3 JOBS='structure-only@car-t*;semantic-only@car-t*;semantic-only@table-g*' bash examples/gpu_eval_parallel.sh
 set -uo pipefail
 name=${NAME:-v2}
 source "$(dirname "$0")/gpu_setup.sh"
-IFS=, read -r -a methods <<< "${METHODS:-drag3d,structure-only,semantic-only,tow3d}"
+methods=() folders=() tasks=()
+if [ -n "${JOBS:-}" ]; then
+  IFS=';' read -r -a jobs <<< "$JOBS"
+  for i in "${!jobs[@]}"; do
+    methods+=("${jobs[$i]%%@*}"); tasks+=("${jobs[$i]#*@}"); folders+=("${name}_${jobs[$i]%%@*}_$i")
+  done
+else
+  IFS=, read -r -a methods <<< "${METHODS:-drag3d,structure-only,semantic-only,tow3d}"
+  for m in "${methods[@]}"; do tasks+=(""); folders+=("${name}_$m"); done
+fi
 pids=()
-for m in "${methods[@]}"; do
-  work=/tmp/eval/${name}_$m
+for i in "${!methods[@]}"; do
+  m=${methods[$i]} f=${folders[$i]}
+  work=/tmp/eval/$f
   mkdir -p "$work"
-  if [ -f "reports/${name}_$m/results.json" ] && [ ! -f "$work/results.json" ]; then
-    cp -r "reports/${name}_$m/." "$work/"  # a fresh machine: resume from the carried folder
+  if [ -f "reports/$f/results.json" ] && [ ! -f "$work/results.json" ]; then
+    cp -r "reports/$f/." "$work/"  # a fresh machine: resume from the carried folder
   fi
-  echo "$(date -u +%FT%TZ) start $m ${EVAL_ARGS:-}" >> "$work/calls.txt"
+  sel=()
+  [ -n "${tasks[$i]}" ] && sel=(--tasks "${tasks[$i]}")
+  echo "$(date -u +%FT%TZ) start $m ${sel[*]} ${EVAL_ARGS:-}" >> "$work/calls.txt"
   timeout --signal=INT "${EVAL_SECONDS:-500}" python3 -m tow3d_warp.cli eval --suite default --methods "$m" \
-    --split all --max-iters "${MAX_ITERS:-200}" --device cuda:0 --out "$work" --no-progress ${EVAL_ARGS:-} \
-    > "$out/eval_log_$m.txt" 2>&1 &
+    --split all --max-iters "${MAX_ITERS:-200}" --device cuda:0 --out "$work" --no-progress "${sel[@]}" ${EVAL_ARGS:-} \
+    > "$out/eval_log_$f.txt" 2>&1 &
   pids+=($!)
 done
 for i in "${!pids[@]}"; do
   wait "${pids[$i]}"
-  echo "$(date -u +%FT%TZ) exit $?" >> "/tmp/eval/${name}_${methods[$i]}/calls.txt"
+  echo "$(date -u +%FT%TZ) exit $?" >> "/tmp/eval/${folders[$i]}/calls.txt"
 done
-for m in "${methods[@]}"; do
-  echo "== $m"; grep -v Warning "$out/eval_log_$m.txt" | tail -n 6
+for f in "${folders[@]}"; do
+  echo "== $f"; grep -v Warning "$out/eval_log_$f.txt" | tail -n 6
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(len(d['entries']), 'entries')" \
-    "/tmp/eval/${name}_$m/results.json" 2>/dev/null
+    "/tmp/eval/$f/results.json" 2>/dev/null
 done
-tar -C /tmp/eval -czf "/tmp/eval_$name.tgz" $(for m in "${methods[@]}"; do echo "${name}_$m"; done)
+tar -C /tmp/eval -czf "/tmp/eval_$name.tgz" "${folders[@]}"
 split -b 15M -d "/tmp/eval_$name.tgz" "$out/eval_$name.tgz.part"
 ls -la "$out"
