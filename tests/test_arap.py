@@ -15,6 +15,7 @@ from tow3d_warp.ops import (
     arap_rotations,
     arap_rotations_torch,
     arap_solve,
+    ArapSolver,
     knn,
 )
 
@@ -379,6 +380,60 @@ def test_solve_rejects_bad_input():
     msg = r"1 connected component\(s\) of the neighbour graph \(one holds point 40\) have no target or positive"
     with pytest.raises(ValueError, match=msg):
         arap_solve(two, nbr2, None, idx, tgt)
+
+
+@pytest.mark.parametrize("solver", ["dense", "cg"])
+def test_arap_solver_reused_equals_fresh_solves(device, solver):
+    """One factored solver, used for several target/anchor/init sets in turn (the edit engine's per-drag reuse),
+    gives for each exactly what a fresh arap_solve gives: no state carries from one solve to the next."""
+    rest, nbr, g = _slab(120, seed=21, device=device)
+    w = (0.5 + torch.rand(120, 8, generator=g, dtype=torch.float64)).to(device)
+    idx = torch.tensor([3, 50, 119], device=device)
+    aw = torch.rand(120, generator=g, dtype=torch.float64).to(device)
+    aw[idx] = 0.0
+    s = ArapSolver(rest, nbr, w, idx, constraint_weight=500.0, anchor_weights=aw, solver=solver)
+    prev = None
+    for trial in range(3):
+        tgt = rest[idx] + 0.2 * torch.randn(3, 3, generator=g, dtype=torch.float64).to(device)
+        anchors = rest + 0.05 * torch.randn(120, 3, generator=g, dtype=torch.float64).to(device)
+        init = rest if prev is None else prev
+        got = s.solve(tgt, anchors, init=init, iterations=6, tol=0)
+        want = arap_solve(rest, nbr, w, idx, tgt, init=init, iterations=6, tol=0, constraint_weight=500.0,
+                          anchors=anchors, anchor_weights=aw, solver=solver)
+        assert torch.equal(got, want)
+        got_e, hist = s.solve(tgt, anchors, init=init, iterations=4, tol=1e-9, return_energy=True)
+        want_e, hist_w = arap_solve(rest, nbr, w, idx, tgt, init=init, iterations=4, tol=1e-9,
+                                    constraint_weight=500.0, anchors=anchors, anchor_weights=aw, solver=solver,
+                                    return_energy=True)
+        assert torch.equal(got_e, want_e) and torch.equal(hist, hist_w)
+        assert (hist[1:] <= hist[:-1] + 1e-9).all()
+        prev = got
+
+
+def test_arap_solver_rejects_bad_input():
+    rest, nbr, _ = _slab(40, seed=12, device="cpu")
+    idx = torch.tensor([0, 1])
+    with pytest.raises(ValueError, match=r"ArapSolver needs targets_idx or anchor_weights"):
+        ArapSolver(rest, nbr)
+    with pytest.raises(ValueError, match="anchor_weights must be non-negative"):
+        ArapSolver(rest, nbr, anchor_weights=-torch.ones(40, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"anchor_weights must be a finite number >= 0, got -1.0"):
+        ArapSolver(rest, nbr, anchor_weights=-1.0)
+    with pytest.raises(ValueError, match=r"targets_idx holds indices in \[0, 40\], outside \[0, 40\)"):
+        ArapSolver(rest, nbr, None, torch.tensor([0, 40]))
+    s = ArapSolver(rest, nbr, None, idx)
+    with pytest.raises(ValueError, match="targets must be given exactly when the solver was built with targets_idx"):
+        s.solve()
+    with pytest.raises(ValueError, match="anchors must be given exactly when the solver was built with anchor_weights"):
+        s.solve(rest[:2], rest)
+    with pytest.raises(ValueError, match=r"targets must have shape \(2, 3\), got \(3, 3\)"):
+        s.solve(rest[:3])
+    with pytest.raises(ValueError, match="targets contains NaN or Inf values"):
+        s.solve(torch.full((2, 3), float("nan"), dtype=torch.float64))
+    with pytest.raises(TypeError, match="inputs must share one dtype, got rest is float64, targets is float32"):
+        s.solve(rest[:2].float())
+    with pytest.raises(ValueError, match=r"iterations must be an int >= 0, got -1"):
+        s.solve(rest[:2], iterations=-1)
 
 
 # ----------------------------------------------------------------------------------------------------------------

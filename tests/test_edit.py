@@ -362,6 +362,36 @@ def test_graphed_synthesis_matches_eager_on_cuda():
     assert gs.stats["captures"] == 2 and gs.stats["graphed"] == 6 and not gs.disabled
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
+def test_edit_loop_graphs_match_eager_on_cuda():
+    """A ToW3D edit on CUDA with every graph (synthesis, tracking, structure solve, encoder) against the same
+    edit eager: the same path up to float rounding, and every graph captured and replayed, none dropped."""
+    model = load_default("chair", device="cuda:0")
+    runs = {}
+    for graphs in (False, True):
+        s = EditSession(model, seed=3)
+        v = s.mesh.verts
+        h = v[v[:, 1].argmax()]
+        s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
+        states = list(s.run(config_for_method("tow3d", max_iters=4, cuda_graphs=graphs), meshes=False))
+        runs[graphs] = (s, states)
+    (se, eager), (sg, graphed) = runs[False], runs[True]
+    assert len(eager) == len(graphed) == 5
+    for a, b in zip(eager, graphed):
+        torch.testing.assert_close(b.handles, a.handles, rtol=0, atol=2e-3)
+        for k in ("motion", "structure", "semantic"):
+            assert b.losses[k] == pytest.approx(a.losses[k], rel=0.05, abs=1e-4), k
+    from tow3d_warp.graphs import graphed_module
+
+    steps = [v for v in sg._steps.values()] + [sg._drag.setup["arap"]]
+    for step in steps:
+        assert not step.disabled and step.stats["replayed"] >= 3, step.name
+    enc = graphed_module(sg._encoder, "image encoder")
+    assert not enc.disabled and enc.stats["graphed"] >= 4
+    assert not sg._graphed.disabled and sg._graphed.stats["graphed"] > 0
+    assert all(not getattr(v, "stats", {}).get("replayed") for v in se._steps.values())
+
+
 def test_structure_free_radius_weights(chair):
     from tow3d_warp.edit import _path_falloff
 

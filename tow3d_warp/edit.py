@@ -183,9 +183,10 @@ class EditConfig:
         mesh_band: per-iteration mesh extraction re-evaluates the SDF only within this many grid cells of the
             last surface (``generator.band.NarrowBandGrid``); 0 evaluates the whole grid every time.
         mesh_refresh: a whole-grid evaluation at least every this many extractions (and for the last state).
-        cuda_graphs: on a CUDA device, replay the tri-plane synthesis (forward and backward) from CUDA graphs
-            (``generator.graphs.GraphedSynthesis``: checked against the eager network at capture, eager on any
-            failure); no effect on the CPU.
+        cuda_graphs: on a CUDA device, replay from CUDA graphs the tri-plane synthesis (forward and backward,
+            ``generator.graphs.GraphedSynthesis``), the handle tracking and the structure ARAP solve
+            (``graphs.CapturedCall``) and the image encoder (forward and backward, ``graphs.GraphedModule``);
+            each checked against its eager code at capture, eager on any failure; no effect on the CPU.
     """
 
     lr: float = 2e-3
@@ -465,6 +466,7 @@ class EditSession:
         self._mesh_banded = False  # whether _mesh_cache came from a narrow-band extraction
         self._band = self._band_key = None
         self._graphed = None  # GraphedSynthesis, made on the first CUDA run with cuda_graphs
+        self._steps: dict = {}  # the loop's CapturedCall steps (tracking, structure solve) by their config key
         self.timings: dict[str, float] | None = None  # set to {} to collect per-phase seconds (profile_edit.py)
         self.generator.ensure_tet_grid()
 
@@ -723,11 +725,11 @@ class EditSession:
                 f_qd = g.sample_features(planes_geo, qd)[0]
                 loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
                 loss = config.w_motion * loss_motion
-                losses["motion"] = float(loss_motion.detach())
+                pending = {"motion": loss_motion.detach()}  # read back once, at the end of the iteration
                 if drag.keep_points is not None:
                     loss_keep = self._keep_loss(drag, planes_geo)
                     loss = loss + config.w_keep * loss_keep
-                    losses["keep"] = float(loss_keep.detach())
+                    pending["keep"] = loss_keep.detach()
             with self._phase("backward"):
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -749,11 +751,11 @@ class EditSession:
                     with self._phase("structure"):
                         l_geo = self._structure_loss(drag, planes.geo, config)
                     shove = shove + config.w_geo * l_geo
-                    losses["structure"] = float(l_geo.detach())
+                    pending["structure"] = l_geo.detach()
                 if config.semantic:
                     l_sem = self._semantic_loss(drag, mesh, config, encoder)
                     shove = shove + config.w_sem * l_sem
-                    losses["semantic"] = float(l_sem.detach())
+                    pending["semantic"] = l_sem.detach()
                 if drag.keep_points is not None:
                     shove = shove + config.w_keep * self._keep_loss(drag, planes.geo)
                 opt_shove.zero_grad(set_to_none=True)
@@ -764,9 +766,13 @@ class EditSession:
                         opt_shove.step()
                 del planes, mesh, shove
 
+            # one host synchronisation for the losses and the latent's finiteness
+            names = list(pending)
+            values = torch.stack([pending[k].float() for k in names] + [torch.isfinite(param).all().float()]).tolist()
+            losses.update(zip(names, values[:-1]))
             losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
                                + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
-            if not all(math.isfinite(v) for v in losses.values()) or not torch.isfinite(param).all():
+            if not all(math.isfinite(v) for v in losses.values()) or values[-1] != 1.0:
                 raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
                                          f"(losses {losses}); the session keeps the last good state")
 
@@ -956,14 +962,23 @@ class EditSession:
         with self._phase("render"):
             views = self._views(mesh, config, drag.setup["mvp"])
         with self._phase("encoder"):
-            emb = encoder(views)
+            emb = self._graphed_encoder(encoder, config)(views)
         cos = torch.nn.functional.cosine_similarity(emb, drag.emb0, dim=-1)
         return (1.0 - cos).sum()
 
-    def _track_structure(self, drag: _Drag, mesh: GeneratedMesh, config: EditConfig) -> torch.Tensor:
-        """ARAP tracking of the structure graph on ``mesh`` with the tracked handles as constraints."""
-        from .ops import arap_solve
+    def _graphed_encoder(self, encoder, config: EditConfig):
+        """The encoder with forward and backward replayed from CUDA graphs (``tow3d_warp.graphs.GraphedModule``)
+        when it is a frozen torch module on CUDA and ``cuda_graphs`` is on; else the encoder itself."""
+        if not (config.cuda_graphs and self._ws_geo.is_cuda and isinstance(encoder, torch.nn.Module)):
+            return encoder
+        from .graphs import graphed_module
 
+        return graphed_module(encoder, "image encoder")
+
+    def _track_structure(self, drag: _Drag, mesh: GeneratedMesh, config: EditConfig) -> torch.Tensor:
+        """ARAP tracking of the structure graph on ``mesh`` with the tracked handles as constraints. The ARAP
+        system is factored once per drag (``ops.ArapSolver``); on CUDA with ``cuda_graphs`` its solve is replayed
+        from a CUDA graph (``tow3d_warp.graphs``)."""
         n_h = drag.handles.shape[0]
         nodes0 = drag.structure0
         m = nodes0.shape[0] - n_h
@@ -971,9 +986,6 @@ class EditSession:
         cur[m:] = drag.handles
         if mesh.verts.shape[0] == 0:
             return cur
-        idx_h = torch.arange(m, m + n_h, device=self.device)
-        weights = torch.full((nodes0.shape[0],), float(config.data_weight), device=self.device)
-        weights[m:] = 0.0
         for _ in range(max(1, config.arap_rounds)):
             near, _ = nearest_vertices(cur[:m], mesh.verts)
             anchors = cur.clone()
@@ -981,9 +993,30 @@ class EditSession:
             if config.arap_iterations == 0 or config.data_weight == 0 and n_h == 0:
                 cur = anchors
                 continue
-            cur = arap_solve(nodes0, drag.graph, targets_idx=idx_h, targets=drag.handles, init=cur,
-                             iterations=config.arap_iterations, anchors=anchors, anchor_weights=weights, tol=0.0)
+            cur = self._structure_solver(drag, config)(drag.handles, anchors, cur)
         return cur
+
+    def _structure_solver(self, drag: _Drag, config: EditConfig):
+        """``solve(handles, anchors, init)`` of this drag's ARAP system, made on first use."""
+        key = ("arap", drag.setup.get("structure"), config.data_weight, config.arap_iterations, config.cuda_graphs)
+        if drag.setup.get("arap_key") != key:
+            from .graphs import CapturedCall
+            from .ops import ArapSolver
+
+            n_h = drag.handles.shape[0]
+            n = drag.structure0.shape[0]
+            weights = torch.full((n,), float(config.data_weight), device=self.device)
+            weights[n - n_h:] = 0.0
+            solver = ArapSolver(drag.structure0, drag.graph, None, torch.arange(n - n_h, n, device=self.device),
+                                anchor_weights=weights)
+            iterations = config.arap_iterations
+
+            def solve(handles, anchors, init):
+                return solver.solve(handles, anchors, init=init, iterations=iterations, tol=0.0)
+
+            drag.setup["arap"] = CapturedCall(solve, "structure ARAP solve", enabled=config.cuda_graphs)
+            drag.setup["arap_key"] = key
+        return drag.setup["arap"]
 
     def _structure_loss(self, drag: _Drag, planes_geo: torch.Tensor, config: EditConfig) -> torch.Tensor:
         offs = drag.setup["structure_offsets"]
@@ -1003,29 +1036,45 @@ class EditSession:
         coarse window of radius ``search_radius``, then 4x and 16x finer 9^3 lattices around the best point),
         each keeping the candidate nearest to the handle's initial feature among those with |sdf| <=
         ``surface_band`` (all candidates when none is that near); then ``track_project`` Newton steps onto the
-        surface."""
+        surface. On CUDA with ``cuda_graphs`` it is replayed from a CUDA graph (``tow3d_warp.graphs``)."""
+        key = ("track", config.search_radius, config.search_step, config.surface_band, config.track_project,
+               config.cuda_graphs)
+        fn = self._steps.get(key)
+        if fn is None:
+            from .graphs import CapturedCall
+
+            lo, hi = self.bounds()
+            coarse = lattice_offsets(max(1, int(round(config.search_radius / config.search_step))),
+                                     config.search_step, device=self.device)
+            coarse = coarse[coarse.norm(dim=1) <= config.search_radius + 1e-9]
+            levels = (coarse, lattice_offsets(4, config.search_step / 4, device=self.device),
+                      lattice_offsets(4, config.search_step / 16, device=self.device))
+
+            def track(handles, ws, planes, feat0, sdf0):
+                return self._track_fn(handles, ws, planes, feat0, sdf0, levels, lo, hi, config)
+
+            fn = CapturedCall(track, "handle tracking", enabled=config.cuda_graphs)
+            self._steps[key] = fn
+        return fn(drag.handles, ws_geo, planes_geo, drag.feat0, drag.sdf0)
+
+    def _track_fn(self, handles, ws_geo, planes_geo, feat0, sdf0, levels, lo, hi, config) -> torch.Tensor:
         g = self.generator
-        lo, hi = self.bounds()
-        coarse = lattice_offsets(max(1, int(round(config.search_radius / config.search_step))), config.search_step,
-                                 device=self.device)
-        coarse = coarse[coarse.norm(dim=1) <= config.search_radius + 1e-9]
-        fine = lattice_offsets(4, config.search_step / 4, device=self.device)
-        finer = lattice_offsets(4, config.search_step / 16, device=self.device)
-        p = drag.handles.clone()
+        p = handles.clone()
         n = p.shape[0]
-        for offs in (coarse, fine, finer):
+        rows = torch.arange(n, device=p.device)
+        for offs in levels:
             cand = (p[:, None, :] + offs[None]).clamp(lo, hi)  # (n, K, 3)
             flat = cand.reshape(-1, 3)
             feat = g.sample_features(planes_geo, flat)  # (1, n K, C), also the SDF's input
-            score = (feat[0].reshape(n, offs.shape[0], -1) - drag.feat0[:, None, :]).abs().sum(-1)
+            score = (feat[0].reshape(n, offs.shape[0], -1) - feat0[:, None, :]).abs().sum(-1)
             sdf = g.sdf_from_features(ws_geo, feat)[0, :, 0].reshape(n, offs.shape[0])
             near = sdf.abs() <= config.surface_band
             near = near | ~near.any(1, keepdim=True)  # no candidate near the surface: all of them
             score = torch.where(near, score, torch.full_like(score, math.inf))
             best = score.argmin(1)
-            p = cand[torch.arange(n, device=self.device), best]
+            p = cand[rows, best]
         for _ in range(config.track_project):
-            p = self._project_to_level(ws_geo, planes_geo, p, drag.sdf0, config.surface_band).clamp(lo, hi)
+            p = self._project_to_level(ws_geo, planes_geo, p, sdf0, config.surface_band).clamp(lo, hi)
         return p
 
     def _project_to_level(self, ws_geo: torch.Tensor, planes_geo: torch.Tensor, p: torch.Tensor,

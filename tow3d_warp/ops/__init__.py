@@ -4,7 +4,7 @@
 |---|---|---|
 | ``sample_triplane`` | ``ops.triplane`` | ``sample_triplane_torch`` |
 | ``rasterize``, ``interpolate``, ``antialias``, ``render`` | ``ops.raster`` | ``*_torch`` in the same module |
-| ``arap_rotations``, ``arap_energy``, ``arap_solve``, ``knn`` | ``ops.arap`` | ``*_torch`` in the same module |
+| ``arap_rotations``, ``arap_energy``, ``arap_solve``, ``ArapSolver``, ``knn`` | ``ops.arap`` | ``*_torch`` in the same module |
 | ``tet_grid``, ``marching_tets`` | ``ops.dmtet`` | ``marching_tets_torch`` |
 | ``mesh_sdf``, ``MeshSDF`` (forward only) | ``ops.sdf`` | ``mesh_sdf_torch`` |
 
@@ -30,7 +30,7 @@ _EXPORTS = {
         "visibility_raycast",
     ],
     "camera": ["look_at", "perspective", "orbit_cameras"],
-    "arap": ["knn", "arap_rotations", "arap_energy", "arap_solve", "arap_rotations_torch", "arap_energy_torch"],
+    "arap": ["knn", "arap_rotations", "arap_energy", "arap_solve", "ArapSolver", "arap_rotations_torch", "arap_energy_torch"],
     "dmtet": ["tet_grid", "marching_tets", "marching_tets_torch"],
     "sdf": ["mesh_sdf", "MeshSDF", "mesh_sdf_torch", "winding_number_torch"],
 }

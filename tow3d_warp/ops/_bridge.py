@@ -48,11 +48,19 @@ def check_tensor(
         want = "(" + ", ".join(str(s) if s is not None else "*" for s in shape) + ")"
         if t.dim() != len(shape) or any(isinstance(s, int) and t.shape[i] != s for i, s in enumerate(shape)):
             raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
-    if finite and t.dtype.is_floating_point and t.numel() and not _all_finite(t):
+    if finite and t.dtype.is_floating_point and t.numel() and not capturing(t) and not _all_finite(t):
         raise ValueError(f"{name} contains NaN or Inf values")
     if t.device.type not in ("cpu", "cuda"):
         raise ValueError(f"{name} is on device {t.device}; the Warp kernels run on cpu or cuda")
     return t
+
+
+def capturing(t: torch.Tensor) -> bool:
+    """Whether ``t`` is a CUDA tensor and torch's current stream is capturing a CUDA graph. The value checks that
+    read a result back to the host (NaN, index ranges) are skipped then: a capture cannot synchronise, and a
+    captured op is only ever replayed on buffers of the shapes it was captured with, whose values came from the
+    same code that ran (checked) eagerly before the capture (``tow3d_warp.graphs``)."""
+    return t.is_cuda and torch.cuda.is_current_stream_capturing()
 
 
 def _all_finite(t: torch.Tensor) -> bool:
@@ -85,7 +93,7 @@ def check_same_dtype(**tensors: torch.Tensor) -> torch.dtype:
 def check_index(name: str, t, upper: int, *, shape=None) -> torch.Tensor:
     """An integer index tensor whose values lie in [0, upper)."""
     check_tensor(name, t, shape=shape, dtypes=(torch.int32, torch.int64), finite=False)
-    if t.numel():
+    if t.numel() and not capturing(t):
         lo, hi = (int(v) for v in torch.aminmax(t))
         if lo < 0 or hi >= upper:
             raise ValueError(f"{name} holds indices in [{lo}, {hi}], outside [0, {upper})")
@@ -122,7 +130,11 @@ def on_device(device: torch.device):
     wdev = _warp.warp_device(device)
     with wp.ScopedDevice(wdev):
         if device.type == "cuda":
-            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device))):
+            # Warp's launches go on torch's current stream. Entering waits on Warp's own current stream (on which
+            # this package enqueues nothing, but a caller might); not while torch captures a graph, where a wait
+            # on a stream outside the capture is an error.
+            stream = torch.cuda.current_stream(device)
+            with wp.ScopedStream(wp.stream_from_torch(stream), sync_enter=not torch.cuda.is_current_stream_capturing()):
                 yield wdev
         else:
             yield wdev

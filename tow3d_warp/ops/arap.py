@@ -16,6 +16,7 @@ theorem), so :func:`arap_energy` computes rotations without differentiating them
 | :func:`arap_rotations` | local step (Warp, ``wp.svd3``) | no (detached) |
 | :func:`arap_energy` | energy, given or optimal rotations (Warp, own adjoint) | rest, deformed, weights, rotations |
 | :func:`arap_solve` | local-global iterations, soft targets and anchors | no (detached) |
+| :class:`ArapSolver` | ``arap_solve`` with the matrix factored once, for repeated solves | no (detached) |
 | :func:`arap_rotations_torch`, :func:`arap_energy_torch` | pure-torch references | energy: torch autograd |
 """
 
@@ -460,107 +461,204 @@ def arap_solve(
     if n == 0:
         out = rest.detach().clone()
         return (out, torch.zeros(1, dtype=torch.float64, device=device)) if return_energy else out
+    solver_ = ArapSolver._build(rest, nbr, weights, targets_idx if targets is not None else None, lam,
+                                anchor_weights if anchors is not None else None, solver)
+    return solver_._iterate(targets, anchors, init, iterations, tol, return_energy)
 
-    f64 = torch.float64
-    r64 = rest.detach().to(f64)
-    w64 = (weights.detach().to(f64) if weights is not None else torch.ones((n, k), dtype=f64, device=device))
-    src = torch.arange(n, device=device).repeat_interleave(k)  # directed edge (src -> dst), owned by src
-    dst = nbr.reshape(-1).long()
-    wflat = w64.reshape(-1)
 
-    # data terms: diagonal a_i and right-hand side lambda C^T c + a * anchors
-    diag_data = torch.zeros(n, dtype=f64, device=device)
-    rhs_data = torch.zeros((n, 3), dtype=f64, device=device)
-    if targets is not None:
-        tidx = targets_idx.long()
-        diag_data.index_add_(0, tidx, torch.full((tidx.shape[0],), lam, dtype=f64, device=device))
-        rhs_data.index_add_(0, tidx, lam * targets.detach().to(f64))
-    if anchors is not None:
-        a = (
-            anchor_weights.detach().to(f64)
-            if isinstance(anchor_weights, torch.Tensor)
-            else torch.full((n,), anchor_weights, dtype=f64, device=device)
-        )
-        diag_data += a
-        rhs_data += a[:, None] * anchors.detach().to(f64)
+class ArapSolver:
+    """:func:`arap_solve` with its fixed part done once: the system matrix, its factorisation and the checks that
+    depend only on the graph, the constrained indices and the weights. Each :meth:`solve` then costs the
+    local-global iterations alone, with new target positions, anchors and starting points. The edit engine keeps
+    one per drag (its structure graph, handle indices and data weights do not change while the shape does).
 
-    # every component of the graph (edges of positive weight) needs a data term
-    live = (wflat > 0) & (src != dst)
-    labels = _components(n, src[live], dst[live])
-    pinned = torch.zeros(n, dtype=torch.bool, device=device)
-    pinned[labels[diag_data > 0]] = True
-    free = (~pinned[labels]).nonzero()
-    if free.numel():
-        n_free = int(torch.unique(labels[free[:, 0]]).numel())
-        raise ValueError(
-            f"{n_free} connected component(s) of the neighbour graph (one holds point {int(free[0, 0])}) have no "
-            "target or positive anchor weight, so their position is undetermined"
-        )
+    Args (as :func:`arap_solve`):
+        rest, neighbors, weights: the graph.
+        targets_idx: ``(M,)`` indices of the points that :meth:`solve`'s ``targets`` pull, or None.
+        constraint_weight: lambda > 0.
+        anchor_weights: a number or ``(N,)`` non-negative tensor: :meth:`solve` takes ``anchors``; None: it takes
+            none.
+        solver: ``"dense"``, ``"cg"`` or ``"auto"``.
 
-    # the fixed system matrix: Laplacian of the symmetric weights + data diagonal
-    deg = torch.zeros(n, dtype=f64, device=device)
-    deg.index_add_(0, src, wflat).index_add_(0, dst, wflat)
-    diag = deg + diag_data
-    use_dense = solver == "dense" or (solver == "auto" and n <= _DENSE_MAX_POINTS)
-    if use_dense:
-        mat = torch.diag(diag)
-        mat.index_put_((src, dst), -wflat, accumulate=True)
-        mat.index_put_((dst, src), -wflat, accumulate=True)
-        chol, info = torch.linalg.cholesky_ex(mat)
-        if int(info) != 0:
-            raise ValueError("arap_solve: the system matrix is not positive definite (check weights and targets)")
-        del mat
-        chol_t = chol.mT
+    :meth:`solve` returns what ``arap_solve`` returns for the same arguments (the same arithmetic). Its own
+    checks are shapes, devices, dtypes and finiteness; the last is skipped while torch captures a CUDA graph
+    (``tow3d_warp.graphs``), and with ``tol=0`` and no ``return_energy`` it never synchronises with the host.
+    """
 
-        def solve(rhs, _x0):
+    def __init__(self, rest: torch.Tensor, neighbors: torch.Tensor, weights: torch.Tensor | None = None,
+                 targets_idx: torch.Tensor | None = None, *, constraint_weight: float = 1e3,
+                 anchor_weights: float | torch.Tensor | None = None, solver: str = "auto"):
+        device, _, nbr = _check_graph(rest, None, neighbors, weights)
+        n = nbr.shape[0]
+        if targets_idx is not None:
+            check_index("targets_idx", targets_idx, n, shape=("M",))
+        if isinstance(anchor_weights, torch.Tensor):
+            check_tensor("anchor_weights", anchor_weights, shape=(n,))
+            if anchor_weights.numel() and float(anchor_weights.min()) < 0:
+                raise ValueError("anchor_weights must be non-negative")
+            check_same_device(rest=rest, neighbors=nbr, targets_idx=targets_idx, anchor_weights=anchor_weights)
+            check_same_dtype(rest=rest, anchor_weights=anchor_weights)
+        else:
+            if anchor_weights is not None:
+                anchor_weights = _scalar("anchor_weights", anchor_weights, lo=0.0, strict=False)
+            check_same_device(rest=rest, neighbors=nbr, targets_idx=targets_idx)
+        if weights is not None and weights.numel() and float(weights.min()) < 0:
+            raise ValueError("weights must be non-negative for arap_solve (the system must be positive definite)")
+        lam = _scalar("constraint_weight", constraint_weight, lo=0.0, strict=True)
+        if solver not in ("auto", "dense", "cg"):
+            raise ValueError(f"solver must be 'auto', 'dense' or 'cg', got {solver!r}")
+        if targets_idx is None and anchor_weights is None:
+            raise ValueError(
+                "ArapSolver needs targets_idx or anchor_weights: without them the result is only defined up to a "
+                "translation"
+            )
+        if n == 0:
+            raise ValueError("ArapSolver needs at least one point")
+        self._setup(rest, nbr, weights, targets_idx, lam, anchor_weights, solver)
+
+    @classmethod
+    def _build(cls, rest, nbr, weights, targets_idx, lam, anchor_weights, solver) -> "ArapSolver":
+        """From arguments :func:`arap_solve` has already checked."""
+        self = cls.__new__(cls)
+        self._setup(rest, nbr, weights, targets_idx, lam, anchor_weights, solver)
+        return self
+
+    def _setup(self, rest, nbr, weights, targets_idx, lam, anchor_weights, solver) -> None:
+        device = rest.device
+        n, k = nbr.shape
+        f64 = torch.float64
+        self.n, self.k, self.device, self.dtype, self.lam = n, k, device, rest.dtype, lam
+        self.nbr = nbr
+        self._rest = rest.detach()
+        self.r64 = self._rest.to(f64)
+        self.w64 = (weights.detach().to(f64) if weights is not None else torch.ones((n, k), dtype=f64, device=device))
+        src = torch.arange(n, device=device).repeat_interleave(k)  # directed edge (src -> dst), owned by src
+        dst = nbr.reshape(-1).long()
+        wflat = self.w64.reshape(-1)
+
+        # data terms: the diagonal; the right-hand side's lambda C^T c + a * anchors is built per solve
+        diag_data = torch.zeros(n, dtype=f64, device=device)
+        self.tidx = None if targets_idx is None else targets_idx.long()
+        if self.tidx is not None:
+            diag_data.index_add_(0, self.tidx, torch.full((self.tidx.shape[0],), lam, dtype=f64, device=device))
+        self.a = None
+        if anchor_weights is not None:
+            self.a = (anchor_weights.detach().to(f64) if isinstance(anchor_weights, torch.Tensor)
+                      else torch.full((n,), anchor_weights, dtype=f64, device=device))
+            diag_data += self.a
+
+        # every component of the graph (edges of positive weight) needs a data term
+        live = (wflat > 0) & (src != dst)
+        labels = _components(n, src[live], dst[live])
+        pinned = torch.zeros(n, dtype=torch.bool, device=device)
+        pinned[labels[diag_data > 0]] = True
+        free = (~pinned[labels]).nonzero()
+        if free.numel():
+            n_free = int(torch.unique(labels[free[:, 0]]).numel())
+            raise ValueError(
+                f"{n_free} connected component(s) of the neighbour graph (one holds point {int(free[0, 0])}) have no "
+                "target or positive anchor weight, so their position is undetermined"
+            )
+
+        # the fixed system matrix: Laplacian of the symmetric weights + data diagonal
+        deg = torch.zeros(n, dtype=f64, device=device)
+        deg.index_add_(0, src, wflat).index_add_(0, dst, wflat)
+        diag = deg + diag_data
+        self.dense = solver == "dense" or (solver == "auto" and n <= _DENSE_MAX_POINTS)
+        if self.dense:
+            mat = torch.diag(diag)
+            mat.index_put_((src, dst), -wflat, accumulate=True)
+            mat.index_put_((dst, src), -wflat, accumulate=True)
+            chol, info = torch.linalg.cholesky_ex(mat)
+            if int(info) != 0:
+                raise ValueError("arap_solve: the system matrix is not positive definite (check weights and targets)")
+            del mat
+            self._chol, self._chol_t = chol, chol.mT
+        else:
+            rows = torch.cat([src, dst, torch.arange(n, device=device)])
+            cols = torch.cat([dst, src, torch.arange(n, device=device)])
+            vals = torch.cat([-wflat, -wflat, diag])
+            self._sparse = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n, n),
+                                                   check_invariants=False).coalesce()
+            self._diag = diag
+
+    def _solve_linear(self, rhs, x0):
+        if self.dense:
             # two triangular solves: 3x faster than torch.cholesky_solve for N = 2000 on this CPU
-            y = torch.linalg.solve_triangular(chol, rhs, upper=False)
-            return torch.linalg.solve_triangular(chol_t, y, upper=True)
+            y = torch.linalg.solve_triangular(self._chol, rhs, upper=False)
+            return torch.linalg.solve_triangular(self._chol_t, y, upper=True)
+        return _pcg(lambda x: self._sparse @ x, self._diag, rhs, x0, tol=1e-12, max_iter=5000)
 
-    else:
-        rows = torch.cat([src, dst, torch.arange(n, device=device)])
-        cols = torch.cat([dst, src, torch.arange(n, device=device)])
-        vals = torch.cat([-wflat, -wflat, diag])
-        sparse = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n, n), check_invariants=False).coalesce()
+    def solve(self, targets: torch.Tensor | None = None, anchors: torch.Tensor | None = None, *,
+              init: torch.Tensor | None = None, iterations: int = 20, tol: float = 1e-8, return_energy: bool = False):
+        """Deformed points ``(N, 3)`` for ``targets`` ``(M, 3)`` (given iff the solver has ``targets_idx``) and
+        ``anchors`` ``(N, 3)`` (given iff it has ``anchor_weights``), from ``init`` (default: the rest pose); as
+        :func:`arap_solve`."""
+        n = self.n
+        if (targets is None) != (self.tidx is None):
+            raise ValueError("targets must be given exactly when the solver was built with targets_idx")
+        if (anchors is None) != (self.a is None):
+            raise ValueError("anchors must be given exactly when the solver was built with anchor_weights")
+        tensors = {"rest": self._rest}
+        if targets is not None:
+            check_tensor("targets", targets, shape=(self.tidx.shape[0], 3))
+            tensors["targets"] = targets
+        if anchors is not None:
+            check_tensor("anchors", anchors, shape=(n, 3))
+            tensors["anchors"] = anchors
+        if init is not None:
+            check_tensor("init", init, shape=(n, 3))
+            tensors["init"] = init
+        check_same_device(**tensors)
+        check_same_dtype(**tensors)
+        if isinstance(iterations, bool) or not isinstance(iterations, numbers.Integral) or iterations < 0:
+            raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
+        tol = _scalar("tol", tol, lo=0.0, strict=False)
+        return self._iterate(targets, anchors, init, iterations, tol, return_energy)
 
-        def solve(rhs, x0):
-            return _pcg(lambda x: sparse @ x, diag, rhs, x0, tol=1e-12, max_iter=5000)
-
-    tgt64 = targets.detach().to(f64) if targets is not None else None
-    anc64 = anchors.detach().to(f64) if anchors is not None else None
-
-    def local(d):
-        # inputs validated above: straight to the Warp program
-        if k == 0:
-            return torch.eye(3, dtype=f64, device=device).expand(n, 3, 3)
-        return apply_program(_RotationsProgram(), device, r64, d, nbr, w64)[0]
-
-    def objective(d, rot):
-        f = apply_program(_EnergyProgram(), device, r64, d, nbr, w64, rot)[0].sum() if k else d.new_zeros(())
+    def _iterate(self, targets, anchors, init, iterations: int, tol: float, return_energy: bool):
+        f64, device, n, k, lam = torch.float64, self.device, self.n, self.k, self.lam
+        r64, nbr, w64, tidx, a = self.r64, self.nbr, self.w64, self.tidx, self.a
+        rhs_data = torch.zeros((n, 3), dtype=f64, device=device)
+        tgt64 = targets.detach().to(f64) if targets is not None else None
+        anc64 = anchors.detach().to(f64) if anchors is not None else None
         if tgt64 is not None:
-            f = f + lam * ((d[tidx] - tgt64) ** 2).sum()
+            rhs_data.index_add_(0, tidx, lam * tgt64)
         if anc64 is not None:
-            f = f + (a[:, None] * (d - anc64) ** 2).sum()
-        return float(f)
+            rhs_data += a[:, None] * anc64
 
-    d = init.detach().to(f64).contiguous() if init is not None else r64.clone()
-    rot = local(d)
-    # the energy (a kernel and a host synchronisation per iteration) only when it is asked for or decides the stop
-    track = return_energy or tol > 0
-    history = [objective(d, rot)] if track else []
-    for it in range(iterations):
-        b = apply_program(_RhsProgram(rhs_data), device, r64, nbr, w64, rot)[0] if k else rhs_data
-        d = solve(b, d)
-        if not track:
-            if it + 1 < iterations:
-                rot = local(d)
-            continue
+        def local(d):
+            # inputs validated above: straight to the Warp program
+            if k == 0:
+                return torch.eye(3, dtype=f64, device=device).expand(n, 3, 3)
+            return apply_program(_RotationsProgram(), device, r64, d, nbr, w64)[0]
+
+        def objective(d, rot):
+            f = apply_program(_EnergyProgram(), device, r64, d, nbr, w64, rot)[0].sum() if k else d.new_zeros(())
+            if tgt64 is not None:
+                f = f + lam * ((d[tidx] - tgt64) ** 2).sum()
+            if anc64 is not None:
+                f = f + (a[:, None] * (d - anc64) ** 2).sum()
+            return float(f)
+
+        d = init.detach().to(f64).contiguous() if init is not None else r64.clone()
         rot = local(d)
-        history.append(objective(d, rot))
-        prev = history[-2]
-        if prev - history[-1] <= tol * max(abs(prev), 1e-300):
-            break
-    out = d.to(dtype)
-    if return_energy:
-        return out, torch.tensor(history, dtype=f64, device=device)
-    return out
+        # the energy (a kernel and a host synchronisation per iteration) only when it is asked for or decides the stop
+        track = return_energy or tol > 0
+        history = [objective(d, rot)] if track else []
+        for it in range(iterations):
+            b = apply_program(_RhsProgram(rhs_data), device, r64, nbr, w64, rot)[0] if k else rhs_data
+            d = self._solve_linear(b, d)
+            if not track:
+                if it + 1 < iterations:
+                    rot = local(d)
+                continue
+            rot = local(d)
+            history.append(objective(d, rot))
+            prev = history[-2]
+            if prev - history[-1] <= tol * max(abs(prev), 1e-300):
+                break
+        out = d.to(self.dtype)
+        if return_energy:
+            return out, torch.tensor(history, dtype=f64, device=device)
+        return out
