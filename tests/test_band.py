@@ -1,6 +1,7 @@
 """Narrow-band grid evaluation (generator/band.py) against the whole-grid reference
 (GET3DGenerator.grid_sdf_deformation and generator.mesh), and its use by the edit engine."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -37,6 +38,20 @@ def test_lattice_layout_detected():
     assert _lattice_size(verts, None) is None
     perm = torch.randperm(verts.shape[0], generator=torch.Generator().manual_seed(0))
     assert _lattice_size(verts[perm], tets) is None  # not in tet_grid's order: no band, always whole grid
+
+
+@pytest.mark.parametrize("r", [0, 1, 2, 3])
+def test_dilate_matches_scipy_box_dilation(r):
+    from scipy.ndimage import binary_dilation
+
+    from tow3d_warp.generator.band import NarrowBandGrid
+
+    rng = np.random.default_rng(r)
+    mask = rng.random((17, 17, 17)) < 0.02
+    mask[0, 5, 16] = mask[16, 16, 0] = True  # at the faces and corners: no wrap-around, no padding effects
+    want = mask.copy() if r == 0 else binary_dilation(mask, structure=np.ones((2 * r + 1,) * 3, bool))
+    got = NarrowBandGrid._dilate(torch.from_numpy(mask), r)
+    assert got.dtype == torch.bool and np.array_equal(got.numpy(), want)
 
 
 def test_band_matches_whole_grid_along_an_edit_like_walk(chair):

@@ -664,6 +664,8 @@ class EditSession:
 
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
              meshes: bool = True):
+        from .ops._bridge import skip_value_checks
+
         self._prepare(drag, config, encoder)
 
         g = self.generator
@@ -706,100 +708,102 @@ class EditSession:
         planes_next = None  # tri-planes of the current latent with gradients, from the end of the last iteration
         it = 0
         while True:
-            it += 1
-            losses = dict(zero)
-            # ---- step 1: drag locally (motion supervision + keep region)
-            if planes_next is None:
+            with skip_value_checks():  # the loop checks its own outcome (finite losses and latent)
+                it += 1
+                losses = dict(zero)
+                # ---- step 1: drag locally (motion supervision + keep region)
+                if planes_next is None:
+                    with self._phase("planes"):
+                        planes_geo = synth(ws_geo_now(), None).geo
+                else:
+                    planes_geo = planes_next.geo
+                planes_next = None
+                remaining = drag.targets - drag.handles
+                dist = remaining.norm(dim=1, keepdim=True)
+                d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
+                with self._phase("motion"):
+                    q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
+                    qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
+                    f_q = g.sample_features(planes_geo, q)[0].detach()
+                    f_qd = g.sample_features(planes_geo, qd)[0]
+                    loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
+                    loss = config.w_motion * loss_motion
+                    pending = {"motion": loss_motion.detach()}  # read back once, at the end of the iteration
+                    if drag.keep_points is not None:
+                        loss_keep = self._keep_loss(drag, planes_geo)
+                        loss = loss + config.w_keep * loss_keep
+                        pending["keep"] = loss_keep.detach()
+                with self._phase("backward"):
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                with self._phase("optimiser"):
+                    opt.step()
+                del planes_geo, loss
+
+                # ---- step 2: shove globally
+                if opt_shove is not None:
+                    ws_geo = ws_geo_now()
+                    with self._phase("planes"):
+                        planes = synth(ws_geo, self._ws_tex)
+                    with self._phase("mesh"):
+                        mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
+                    shove = ws_geo.new_zeros(())
+                    if config.structure:
+                        with self._phase("structure"), torch.no_grad():
+                            drag.structure = self._track_structure(drag, mesh, config)
+                        with self._phase("structure"):
+                            l_geo = self._structure_loss(drag, planes.geo, config)
+                        shove = shove + config.w_geo * l_geo
+                        pending["structure"] = l_geo.detach()
+                    if config.semantic:
+                        l_sem = self._semantic_loss(drag, mesh, config, encoder)
+                        shove = shove + config.w_sem * l_sem
+                        pending["semantic"] = l_sem.detach()
+                    if drag.keep_points is not None:
+                        shove = shove + config.w_keep * self._keep_loss(drag, planes.geo)
+                    opt_shove.zero_grad(set_to_none=True)
+                    if shove.requires_grad:
+                        with self._phase("backward"):
+                            shove.backward()
+                        with self._phase("optimiser"):
+                            opt_shove.step()
+                    del planes, mesh, shove
+
+                # one host synchronisation for the losses and the latent's finiteness
+                names = list(pending)
+                values = torch.stack([pending[k].float() for k in names] + [torch.isfinite(param).all().float()]).tolist()
+                losses.update(zip(names, values[:-1]))
+                losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
+                                   + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
+                if not all(math.isfinite(v) for v in losses.values()) or values[-1] != 1.0:
+                    raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
+                                             f"(losses {losses}); the session keeps the last good state")
+
+                # ---- commit this iteration, track the handles on the new shape. The new latent's tri-planes are
+                # computed once, with gradients, and serve the tracking, this state's mesh and the next drag step.
+                ws_next = ws_geo_now()
                 with self._phase("planes"):
-                    planes_geo = synth(ws_geo_now(), None).geo
-            else:
-                planes_geo = planes_next.geo
-            planes_next = None
-            remaining = drag.targets - drag.handles
-            dist = remaining.norm(dim=1, keepdim=True)
-            d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
-            with self._phase("motion"):
-                q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
-                qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
-                f_q = g.sample_features(planes_geo, q)[0].detach()
-                f_qd = g.sample_features(planes_geo, qd)[0]
-                loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
-                loss = config.w_motion * loss_motion
-                pending = {"motion": loss_motion.detach()}  # read back once, at the end of the iteration
-                if drag.keep_points is not None:
-                    loss_keep = self._keep_loss(drag, planes_geo)
-                    loss = loss + config.w_keep * loss_keep
-                    pending["keep"] = loss_keep.detach()
-            with self._phase("backward"):
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-            with self._phase("optimiser"):
-                opt.step()
-            del planes_geo, loss
-
-            # ---- step 2: shove globally
-            if opt_shove is not None:
-                ws_geo = ws_geo_now()
-                with self._phase("planes"):
-                    planes = synth(ws_geo, self._ws_tex)
-                with self._phase("mesh"):
-                    mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
-                shove = ws_geo.new_zeros(())
-                if config.structure:
-                    with self._phase("structure"), torch.no_grad():
-                        drag.structure = self._track_structure(drag, mesh, config)
-                    with self._phase("structure"):
-                        l_geo = self._structure_loss(drag, planes.geo, config)
-                    shove = shove + config.w_geo * l_geo
-                    pending["structure"] = l_geo.detach()
-                if config.semantic:
-                    l_sem = self._semantic_loss(drag, mesh, config, encoder)
-                    shove = shove + config.w_sem * l_sem
-                    pending["semantic"] = l_sem.detach()
-                if drag.keep_points is not None:
-                    shove = shove + config.w_keep * self._keep_loss(drag, planes.geo)
-                opt_shove.zero_grad(set_to_none=True)
-                if shove.requires_grad:
-                    with self._phase("backward"):
-                        shove.backward()
-                    with self._phase("optimiser"):
-                        opt_shove.step()
-                del planes, mesh, shove
-
-            # one host synchronisation for the losses and the latent's finiteness
-            names = list(pending)
-            values = torch.stack([pending[k].float() for k in names] + [torch.isfinite(param).all().float()]).tolist()
-            losses.update(zip(names, values[:-1]))
-            losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
-                               + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
-            if not all(math.isfinite(v) for v in losses.values()) or values[-1] != 1.0:
-                raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
-                                         f"(losses {losses}); the session keeps the last good state")
-
-            # ---- commit this iteration, track the handles on the new shape. The new latent's tri-planes are
-            # computed once, with gradients, and serve the tracking, this state's mesh and the next drag step.
-            ws_next = ws_geo_now()
-            with self._phase("planes"):
-                planes_next = synth(ws_next, self._ws_tex)
-            with torch.no_grad():
-                new_ws = ws_next.detach().clone()
-                geo_now = planes_next.geo.detach()
-                with self._phase("tracking"):
-                    drag.handles = self._track_handles(drag, new_ws, geo_now, config)
-                self._ws_geo = new_ws
-                drag.iterations += 1
-            dist_now = (drag.handles - drag.targets).norm(dim=1)
-            reason = self._reason(float(dist_now.max()) if dist_now.numel() else 0.0, config, it)
-            mesh_now = None
-            with torch.no_grad(), self._phase("mesh"):
-                if meshes:
-                    mesh_now = self._extract(new_ws, TriPlanes(geo_now, planes_next.tex.detach()), grad=False,
-                                             band=band)
-                if reason is not None and (mesh_now is None or (band is not None and band.since_full > 0)):
-                    mesh_now = self.generator.mesh(new_ws, self._ws_tex)  # the last state: the whole grid
-            self._mesh_cache = mesh_now
-            self._mesh_banded = mesh_now is not None and reason is None and band is not None and band.since_full > 0
-            state = self._state(drag.iterations, drag, losses, mesh_now, t0)
+                    planes_next = synth(ws_next, self._ws_tex)
+                with torch.no_grad():
+                    new_ws = ws_next.detach().clone()
+                    geo_now = planes_next.geo.detach()
+                    with self._phase("tracking"):
+                        drag.handles = self._track_handles(drag, new_ws, geo_now, config)
+                    self._ws_geo = new_ws
+                    drag.iterations += 1
+                dist_now = (drag.handles - drag.targets).norm(dim=1)
+                reason = self._reason(float(dist_now.max()) if dist_now.numel() else 0.0, config, it)
+                mesh_now = None
+                with torch.no_grad(), self._phase("mesh"):
+                    if meshes:
+                        mesh_now = self._extract(new_ws, TriPlanes(geo_now, planes_next.tex.detach()), grad=False,
+                                                 band=band)
+                    if reason is not None and (mesh_now is None or (band is not None and band.since_full > 0)):
+                        mesh_now = self.generator.mesh(new_ws, self._ws_tex)  # the last state: the whole grid
+                self._mesh_cache = mesh_now
+                self._mesh_banded = (mesh_now is not None and reason is None and band is not None
+                                     and band.since_full > 0)
+                state = self._state(drag.iterations, drag, losses, mesh_now, t0)
             if reason is not None:
                 planes_next = None
                 yield dataclasses.replace(state, stop_reason=reason)

@@ -90,14 +90,15 @@ class NarrowBandGrid:
 
     @staticmethod
     def _dilate(mask: torch.Tensor, r: int) -> torch.Tensor:
-        """(n, n, n) bool mask grown by r lattice cells in the max norm (a (2r+1)^3 box), by shifted ORs."""
-        m = mask.clone()
-        for _ in range(r):
-            for axis in range(3):
-                src = m.clone()
-                m.narrow(axis, 1, m.shape[axis] - 1).logical_or_(src.narrow(axis, 0, m.shape[axis] - 1))
-                m.narrow(axis, 0, m.shape[axis] - 1).logical_or_(src.narrow(axis, 1, m.shape[axis] - 1))
-        return m
+        """(n, n, n) bool mask grown by r lattice cells in the max norm (a (2r+1)^3 box): three separable 1-D max
+        pools (a box is the product of three segments; the padding never wins a max)."""
+        if r == 0:
+            return mask.clone()
+        k = 2 * r + 1
+        m = mask.to(torch.float32)[None, None]
+        for kernel in ((k, 1, 1), (1, k, 1), (1, 1, k)):
+            m = torch.nn.functional.max_pool3d(m, kernel, stride=1, padding=tuple(x // 2 for x in kernel))
+        return m[0, 0] > 0
 
     def _mixed(self, sdf: torch.Tensor) -> torch.Tensor:
         """(n, n, n) bool: vertices whose 3^3 neighbourhood holds both signs (``sdf > 0`` vs not)."""
@@ -120,8 +121,8 @@ class NarrowBandGrid:
         sdf = self._sdf.index_put((idx,), sub.sdf[0, :, 0])
         deform = self._deform.index_put((idx,), sub.deformation[0])
         shell = (band & ~inner).reshape(-1)
-        moved = bool(((sdf[shell] > 0) != (self._sdf[shell] > 0)).any())
-        has_in, has_out = bool((sdf > 0).any()), bool((sdf < 0).any())
+        moved, has_in, has_out = torch.stack([  # one host read for the three tests
+            torch.where(shell, (sdf > 0) != (self._sdf > 0), False).any(), (sdf > 0).any(), (sdf < 0).any()]).tolist()
         if moved or not (has_in and has_out):
             self.stats["fallbacks"] += 1
             return self._full(ws_geo, planes_geo)

@@ -14,6 +14,7 @@ as long as autograd holds the program; nothing is recorded when no input require
 
 from __future__ import annotations
 
+import contextvars
 import math
 from contextlib import contextmanager
 from typing import Sequence
@@ -48,11 +49,29 @@ def check_tensor(
         want = "(" + ", ".join(str(s) if s is not None else "*" for s in shape) + ")"
         if t.dim() != len(shape) or any(isinstance(s, int) and t.shape[i] != s for i, s in enumerate(shape)):
             raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
-    if finite and t.dtype.is_floating_point and t.numel() and not capturing(t) and not _all_finite(t):
+    if finite and t.dtype.is_floating_point and t.numel() and not _SKIP_VALUE_CHECKS.get() and not capturing(t) \
+            and not _all_finite(t):
         raise ValueError(f"{name} contains NaN or Inf values")
     if t.device.type not in ("cpu", "cuda"):
         raise ValueError(f"{name} is on device {t.device}; the Warp kernels run on cpu or cuda")
     return t
+
+
+_SKIP_VALUE_CHECKS = contextvars.ContextVar("tow3d_skip_value_checks", default=False)
+
+
+@contextmanager
+def skip_value_checks():
+    """Inside, the ops skip the input checks that read values back to the host (NaN/Inf, index ranges); shapes,
+    dtypes and devices are still checked. For a caller whose inputs are its own results, with its own check on
+    the outcome: the edit loop (its inputs were checked when the drag was set; every iteration checks that the
+    losses and the latent are finite, and a NaN anywhere upstream reaches them). On a GPU each of those checks
+    is a host synchronisation, dozens per iteration (docs/PERFORMANCE.md)."""
+    token = _SKIP_VALUE_CHECKS.set(True)
+    try:
+        yield
+    finally:
+        _SKIP_VALUE_CHECKS.reset(token)
 
 
 def capturing(t: torch.Tensor) -> bool:
@@ -93,7 +112,7 @@ def check_same_dtype(**tensors: torch.Tensor) -> torch.dtype:
 def check_index(name: str, t, upper: int, *, shape=None) -> torch.Tensor:
     """An integer index tensor whose values lie in [0, upper)."""
     check_tensor(name, t, shape=shape, dtypes=(torch.int32, torch.int64), finite=False)
-    if t.numel() and not capturing(t):
+    if t.numel() and not _SKIP_VALUE_CHECKS.get() and not capturing(t):
         lo, hi = (int(v) for v in torch.aminmax(t))
         if lo < 0 or hi >= upper:
             raise ValueError(f"{name} holds indices in [{lo}, {hi}], outside [0, {upper})")
