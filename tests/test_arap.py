@@ -400,12 +400,14 @@ def test_arap_solver_reused_equals_fresh_solves(device, solver):
         got = s.solve(tgt, anchors, init=init, iterations=6, tol=0)
         want = arap_solve(rest, nbr, w, idx, tgt, init=init, iterations=6, tol=0, constraint_weight=500.0,
                           anchors=anchors, anchor_weights=aw, solver=solver)
-        assert torch.equal(got, want)
+        exact = device == "cpu"  # the right-hand side's float64 atomics have no fixed order on a GPU
+        same = torch.equal if exact else (lambda a, b: torch.allclose(a, b, rtol=0, atol=1e-12))
+        assert same(got, want)
         got_e, hist = s.solve(tgt, anchors, init=init, iterations=4, tol=1e-9, return_energy=True)
         want_e, hist_w = arap_solve(rest, nbr, w, idx, tgt, init=init, iterations=4, tol=1e-9,
                                     constraint_weight=500.0, anchors=anchors, anchor_weights=aw, solver=solver,
                                     return_energy=True)
-        assert torch.equal(got_e, want_e) and torch.equal(hist, hist_w)
+        assert same(got_e, want_e) and (same(hist, hist_w) if exact else torch.allclose(hist, hist_w, rtol=1e-12))
         assert (hist[1:] <= hist[:-1] + 1e-9).all()
         prev = got
 

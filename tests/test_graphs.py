@@ -43,7 +43,7 @@ def _newton_fn(planes, w):
     from tow3d_warp.ops import sample_triplane
 
     def value(x):
-        return torch.tanh(sample_triplane(planes, x) @ w).sum(1)
+        return torch.tanh(sample_triplane(planes, x, points_grad=True) @ w).sum(1)
 
     def step(p):
         with torch.enable_grad():
@@ -102,6 +102,7 @@ def test_captured_call_replays_arap_solver():
 
 @cuda
 def test_captured_call_falls_back_when_capture_fails():
+    assert torch.cuda.current_stream() == torch.cuda.default_stream()
     def fn(x):
         return x * float(x.sum())  # a host read: cannot be captured
 
@@ -112,6 +113,8 @@ def test_captured_call_falls_back_when_capture_fails():
     assert torch.equal(y, x * 3.0)
     assert torch.equal(cc(x + 1), (x + 1) * 6.0)  # eager from now on, still right
     assert cc.disabled and cc.stats["replayed"] == 0
+    assert torch.cuda.current_stream() == torch.cuda.default_stream()  # the failed capture's stream is gone
+    assert torch.equal(torch.arange(3.0, device="cuda") * 2, x * 2)  # and the device still works
 
 
 @cuda
@@ -133,3 +136,33 @@ def test_graphed_module_matches_module_in_value_and_gradient():
     with torch.no_grad():
         torch.testing.assert_close(gm(x), net(x))  # no gradient wanted: the module itself
     assert not gm.disabled and gm.stats["graphed"] == 3 and gm.stats["captures"] == 1
+
+
+@cuda
+def test_captured_call_rejects_a_replay_that_differs():
+    """A tolerance no replay can meet (< 0): the check fails, the signature runs eagerly, results stay right."""
+    cc = CapturedCall(lambda x: x * 2 + 1, "strict", check_tol=-1.0)
+    x = torch.arange(4.0, device="cuda")
+    with pytest.warns(RuntimeWarning, match=r"CUDA graph of strict disabled .*graph replay differs from the eager"):
+        y = cc(x)
+    assert torch.equal(y, x * 2 + 1) and torch.equal(cc(x + 1), x * 2 + 3)
+    assert cc.stats == {"replayed": 0, "eager": 2, "captures": 1}
+
+
+@cuda
+def test_captured_call_probe_catches_a_graph_that_froze_its_input():
+    """A function that memoises by storage address is right eagerly (each call's input is a new tensor) but
+    captures a constant (the static input's address was memoised during warm-up): the probe (a perturbed input)
+    sees the replay differ, and the signature runs eagerly."""
+    memo = {}
+
+    def fn(x):
+        if x.data_ptr() not in memo:
+            memo[x.data_ptr()] = x * 2
+        return memo[x.data_ptr()] + 0
+
+    cc = CapturedCall(fn, "memo")
+    x = torch.linspace(1.0, 2.0, 8, device="cuda")
+    with pytest.warns(RuntimeWarning, match="CUDA graph of memo disabled .*graph replay differs"):
+        assert torch.equal(cc(x), x * 2)
+    assert cc.disabled and cc.check_errors

@@ -771,7 +771,8 @@ class EditSession:
 
                 # one host synchronisation for the losses and the latent's finiteness
                 names = list(pending)
-                values = torch.stack([pending[k].float() for k in names] + [torch.isfinite(param).all().float()]).tolist()
+                values = torch.stack([pending[k].double() for k in names]
+                                     + [torch.isfinite(param).all().double()]).tolist()
                 losses.update(zip(names, values[:-1]))
                 losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
                                    + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
@@ -1041,8 +1042,9 @@ class EditSession:
         each keeping the candidate nearest to the handle's initial feature among those with |sdf| <=
         ``surface_band`` (all candidates when none is that near); then ``track_project`` Newton steps onto the
         surface. On CUDA with ``cuda_graphs`` it is replayed from a CUDA graph (``tow3d_warp.graphs``)."""
+        g = self.generator
         key = ("track", config.search_radius, config.search_step, config.surface_band, config.track_project,
-               config.cuda_graphs)
+               config.cuda_graphs, g.sampler, g.tet_verts.data_ptr())  # the grid's bounds are read by the graph
         fn = self._steps.get(key)
         if fn is None:
             from .graphs import CapturedCall

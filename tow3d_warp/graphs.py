@@ -90,8 +90,9 @@ class CapturedCall:
         if entry is None:
             return self._capture(key, args)
         graph, static_in, static_out, single = entry
-        for s, a in zip(static_in, args):
-            s.copy_(a)
+        with torch.no_grad():
+            for s, a in zip(static_in, args):
+                s.copy_(a)
         graph.replay()
         self.stats["replayed"] += 1
         out = tuple(o.clone() for o in static_out)
@@ -123,13 +124,17 @@ class CapturedCall:
                     self.fn(*static_in)
             torch.cuda.current_stream(args[0].device).wait_stream(side)
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph), torch.no_grad():
-                static_out = _as_tuple(self.fn(*static_in))
+            # the outer stream context puts the current stream back even when a failed capture's capture_end()
+            # raises inside torch.cuda.graph's exit, before that exit restores the stream itself
+            with torch.cuda.stream(torch.cuda.current_stream(args[0].device)):
+                with torch.cuda.graph(graph), torch.no_grad():
+                    static_out = _as_tuple(self.fn(*static_in))
             self.stats["captures"] += 1
             err = 0.0
             for inputs, want in ((args, ref), (probe_args, ref_probe)):
-                for s, a in zip(static_in, inputs):
-                    s.copy_(a)
+                with torch.no_grad():
+                    for s, a in zip(static_in, inputs):
+                        s.copy_(a)
                 graph.replay()
                 if len(static_out) != len(want):
                     raise RuntimeError(f"the replay returned {len(static_out)} tensors, the eager call {len(want)}")
@@ -206,8 +211,9 @@ class GraphedModule:
             (grad_e,) = torch.autograd.grad((out_e * proj).sum(), xe)
             out_e, grad_e = out_e.detach(), grad_e.detach()
 
-            fn = torch.cuda.make_graphed_callables(copy.deepcopy(self.module),
-                                                   (x.detach().clone().requires_grad_(True),))
+            with torch.cuda.stream(torch.cuda.current_stream(x.device)):  # restored on a failed capture too
+                fn = torch.cuda.make_graphed_callables(copy.deepcopy(self.module),
+                                                       (x.detach().clone().requires_grad_(True),))
             self.stats["captures"] += 1
             xg = probe.clone().requires_grad_(True)
             out_g = fn(xg)

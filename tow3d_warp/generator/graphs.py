@@ -123,7 +123,8 @@ class GraphedSynthesis:
             (grad_e,) = torch.autograd.grad((out_e * proj).sum(), eager_in[0])
             out_e, grad_e = out_e.detach(), grad_e.detach()
 
-            fn = torch.cuda.make_graphed_callables(_Synth(self.generator, with_tex), tuple(sample))
+            with torch.cuda.stream(torch.cuda.current_stream(ws_geo.device)):  # restored on a failed capture too
+                fn = torch.cuda.make_graphed_callables(_Synth(self.generator, with_tex), tuple(sample))
             self.stats["captures"] += 1
             graph_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
             out_g = fn(*graph_in)

@@ -571,7 +571,7 @@ class ArapSolver:
             mat.index_put_((dst, src), -wflat, accumulate=True)
             chol, info = torch.linalg.cholesky_ex(mat)
             if int(info) != 0:
-                raise ValueError("arap_solve: the system matrix is not positive definite (check weights and targets)")
+                raise ValueError("the ARAP system matrix is not positive definite (check weights and targets)")
             del mat
             self._chol, self._chol_t = chol, chol.mT
         else:
