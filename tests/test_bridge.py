@@ -48,3 +48,27 @@ def test_programs_are_freed_with_and_without_backward():
     for fn in (forward_only, with_backward, raster_chain):
         made, alive = _programs_alive(fn)
         assert made >= 5 and alive == 0, (fn.__name__, made, alive)
+
+
+def test_skip_value_checks_skips_only_value_checks_and_resets():
+    import pytest
+
+    nan = torch.tensor([[0.0, float("nan"), 0.0]])
+    with pytest.raises(ValueError, match="points contains NaN or Inf values"):
+        _bridge.check_tensor("points", nan, shape=("N", 3))
+    with pytest.raises(ValueError, match=r"idx holds indices in \[0, 7\], outside \[0, 5\)"):
+        _bridge.check_index("idx", torch.tensor([0, 7]), 5)
+    with _bridge.skip_value_checks():
+        _bridge.check_tensor("points", nan, shape=("N", 3))  # values are not read back
+        _bridge.check_index("idx", torch.tensor([0, 7]), 5)
+        with pytest.raises(ValueError, match=r"points must have shape \(N, 3\), got \(1, 2\)"):
+            _bridge.check_tensor("points", nan[:, :2], shape=("N", 3))  # shapes still are checked
+    with pytest.raises(ValueError, match="points contains NaN or Inf values"):
+        _bridge.check_tensor("points", nan, shape=("N", 3))  # and the checks are back after the block
+    try:
+        with _bridge.skip_value_checks():
+            raise KeyError("x")
+    except KeyError:
+        pass
+    with pytest.raises(ValueError, match="points contains NaN or Inf values"):
+        _bridge.check_tensor("points", nan, shape=("N", 3))  # also after an exception inside

@@ -394,6 +394,25 @@ def test_edit_loop_graphs_match_eager_on_cuda():
     assert all(not getattr(v, "stats", {}).get("replayed") for v in se._steps.values())
 
 
+def test_value_checks_are_on_between_iterations(chair):
+    """The loop skips the ops' value checks of its own intermediates (ops._bridge.skip_value_checks) only while an
+    iteration computes: at every yield, the caller's own op calls are checked again."""
+    from tow3d_warp.ops import _bridge, sample_triplane
+
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    planes = torch.zeros(3, 4, 4, 2)
+    bad = torch.tensor([[0.0, float("nan"), 0.0]])
+    seen = 0
+    for state in s.run(config_for_method("tow3d", max_iters=2, n_views=2, view_resolution=64)):
+        assert not _bridge._SKIP_VALUE_CHECKS.get()
+        with pytest.raises(ValueError, match="points contains NaN or Inf values"):
+            sample_triplane(planes, bad)
+        seen += 1
+    assert seen == 3
+
+
 def test_structure_free_radius_weights(chair):
     from tow3d_warp.edit import _path_falloff
 
