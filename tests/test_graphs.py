@@ -166,3 +166,13 @@ def test_captured_call_probe_catches_a_graph_that_froze_its_input():
     with pytest.warns(RuntimeWarning, match="CUDA graph of memo disabled .*graph replay differs"):
         assert torch.equal(cc(x), x * 2)
     assert cc.disabled and cc.check_errors
+
+
+def test_relative_difference():
+    from tow3d_warp.graphs import relative_difference
+
+    a = torch.tensor([1.0, -4.0, 2.0])
+    assert relative_difference(a + torch.tensor([0.0, 0.5, 0.0]), a) == pytest.approx(0.5 / 4.0)
+    small = torch.tensor([0.1, -0.2])
+    assert relative_difference(small + 0.05, small) == pytest.approx(0.05)  # scale at least 1
+    assert relative_difference(torch.empty(0), torch.empty(0)) == 0.0

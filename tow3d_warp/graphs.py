@@ -33,7 +33,37 @@ from typing import Callable
 
 import torch
 
-__all__ = ["CapturedCall", "GraphedModule", "graphed_module"]
+__all__ = ["CapturedCall", "GraphedModule", "graphed_module", "graph_differentiable", "relative_difference"]
+
+
+def relative_difference(got: torch.Tensor, want: torch.Tensor) -> float:
+    """max |got - want| relative to the larger of 1 and max |want| (0 for empty tensors): the graph checks' measure."""
+    if not want.numel():
+        return 0.0
+    return float((got.double() - want.double()).abs().max()) / max(1.0, float(want.abs().max()))
+
+
+def graph_differentiable(eager: Callable, to_graph: torch.nn.Module, sample: tuple, probe: tuple, *,
+                         generator: torch.Generator):
+    """``torch.cuda.make_graphed_callables(to_graph, sample)`` and its difference from ``eager`` on ``probe``.
+
+    ``eager`` and ``to_graph`` compute the same function (``to_graph`` must be a module of its own: the capture
+    replaces its forward). The first input is differentiated; the difference is the larger of the outputs' and of
+    the gradients of a random projection of the output (:func:`relative_difference`). Returns (graphed callable,
+    difference). The probe should differ from the capture sample, so that a graph that froze its inputs fails."""
+    eager_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
+    out_e = eager(*eager_in)
+    proj = torch.randn(out_e.shape, generator=generator, device=out_e.device, dtype=out_e.dtype)
+    (grad_e,) = torch.autograd.grad((out_e * proj).sum(), eager_in[0])
+    out_e, grad_e = out_e.detach(), grad_e.detach()
+    with torch.cuda.stream(torch.cuda.current_stream(sample[0].device)):  # restored on a failed capture too
+        fn = torch.cuda.make_graphed_callables(to_graph, tuple(sample))
+    graph_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
+    out_g = fn(*graph_in)
+    (grad_g,) = torch.autograd.grad((out_g * proj).sum(), graph_in[0])
+    # clones: the graph's static buffers are overwritten by the next replay
+    err = max(relative_difference(out_g.detach().clone(), out_e), relative_difference(grad_g.detach().clone(), grad_e))
+    return fn, err
 
 
 def _as_tuple(out):
@@ -141,9 +171,7 @@ class CapturedCall:
                 for o, w in zip(static_out, want):
                     if o.shape != w.shape:
                         raise RuntimeError(f"replay shape {tuple(o.shape)} != eager {tuple(w.shape)}")
-                    if w.numel():
-                        scale = max(1.0, float(w.abs().max()))
-                        err = max(err, float((o.double() - w.double()).abs().max()) / scale)
+                    err = max(err, relative_difference(o, w))
             self.check_errors[key] = err
             if not err <= self.check_tol:
                 raise RuntimeError(f"graph replay differs from the eager call by {err:.3g}")
@@ -205,22 +233,9 @@ class GraphedModule:
             gen = torch.Generator(device=x.device).manual_seed(0)
             probe = x.detach() + 0.01 * float(x.detach().abs().max().clamp_min(1e-6)) * torch.randn(
                 x.shape, generator=gen, device=x.device, dtype=x.dtype)
-            xe = probe.clone().requires_grad_(True)
-            out_e = self.module(xe)
-            proj = torch.randn(out_e.shape, generator=gen, device=out_e.device, dtype=out_e.dtype)
-            (grad_e,) = torch.autograd.grad((out_e * proj).sum(), xe)
-            out_e, grad_e = out_e.detach(), grad_e.detach()
-
-            with torch.cuda.stream(torch.cuda.current_stream(x.device)):  # restored on a failed capture too
-                fn = torch.cuda.make_graphed_callables(copy.deepcopy(self.module),
-                                                       (x.detach().clone().requires_grad_(True),))
+            fn, err = graph_differentiable(self.module, copy.deepcopy(self.module),
+                                           (x.detach().clone().requires_grad_(True),), (probe,), generator=gen)
             self.stats["captures"] += 1
-            xg = probe.clone().requires_grad_(True)
-            out_g = fn(xg)
-            (grad_g,) = torch.autograd.grad((out_g * proj).sum(), xg)
-            out_g, grad_g = out_g.detach().clone(), grad_g.detach().clone()
-            err = max(float((out_g - out_e).abs().max()) / max(1.0, float(out_e.abs().max())),
-                      float((grad_g - grad_e).abs().max()) / max(1.0, float(grad_e.abs().max())))
             self.check_errors[key] = err
             if not err <= self.check_tol:
                 raise RuntimeError(f"graph replay differs from the eager module by {err:.3g}")

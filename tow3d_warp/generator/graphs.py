@@ -25,6 +25,8 @@ import warnings
 
 import torch
 
+from ..graphs import graph_differentiable
+
 __all__ = ["GraphedSynthesis"]
 
 
@@ -117,21 +119,9 @@ class GraphedSynthesis:
             gen = torch.Generator(device=ws_geo.device).manual_seed(0)
             probe = [sample[0].detach() + 0.01 * torch.randn(sample[0].shape, generator=gen, device=ws_geo.device,
                                                              dtype=ws_geo.dtype)] + sample[1:]
-            eager_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
-            out_e = _Synth(self.generator, with_tex)(*eager_in)
-            proj = torch.randn(out_e.shape, generator=gen, device=out_e.device, dtype=out_e.dtype)
-            (grad_e,) = torch.autograd.grad((out_e * proj).sum(), eager_in[0])
-            out_e, grad_e = out_e.detach(), grad_e.detach()
-
-            with torch.cuda.stream(torch.cuda.current_stream(ws_geo.device)):  # restored on a failed capture too
-                fn = torch.cuda.make_graphed_callables(_Synth(self.generator, with_tex), tuple(sample))
+            fn, err = graph_differentiable(_Synth(self.generator, with_tex), _Synth(self.generator, with_tex),
+                                           tuple(sample), tuple(probe), generator=gen)
             self.stats["captures"] += 1
-            graph_in = [t.detach().clone().requires_grad_(i == 0) for i, t in enumerate(probe)]
-            out_g = fn(*graph_in)
-            (grad_g,) = torch.autograd.grad((out_g * proj).sum(), graph_in[0])
-            out_g, grad_g = out_g.detach().clone(), grad_g.detach().clone()  # static buffers: the next replay reuses them
-            err = max(float((out_g - out_e).abs().max()) / max(1.0, float(out_e.abs().max())),
-                      float((grad_g - grad_e).abs().max()) / max(1.0, float(grad_e.abs().max())))
             self.check_errors[key] = err
             if not err <= self.check_tol:
                 raise RuntimeError(f"graph replay differs from the eager synthesis by {err:.3g}")

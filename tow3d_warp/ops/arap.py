@@ -351,6 +351,16 @@ def _scalar(name: str, value, *, lo: float, strict: bool) -> float:
     return value
 
 
+def _check_system(weights, constraint_weight, solver: str) -> float:
+    """The checks of the system matrix's own arguments (arap_solve, ArapSolver); returns the constraint weight."""
+    if weights is not None and weights.numel() and float(weights.min()) < 0:
+        raise ValueError("weights must be non-negative for arap_solve (the system must be positive definite)")
+    lam = _scalar("constraint_weight", constraint_weight, lo=0.0, strict=True)
+    if solver not in ("auto", "dense", "cg"):
+        raise ValueError(f"solver must be 'auto', 'dense' or 'cg', got {solver!r}")
+    return lam
+
+
 def arap_solve(
     rest: torch.Tensor,
     neighbors: torch.Tensor,
@@ -445,14 +455,10 @@ def arap_solve(
         anchors=anchors,
         anchor_weights=anchor_weights if isinstance(anchor_weights, torch.Tensor) else None,
     )
-    if weights is not None and weights.numel() and float(weights.min()) < 0:
-        raise ValueError("weights must be non-negative for arap_solve (the system must be positive definite)")
+    lam = _check_system(weights, constraint_weight, solver)
     if isinstance(iterations, bool) or not isinstance(iterations, numbers.Integral) or iterations < 0:
         raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
-    lam = _scalar("constraint_weight", constraint_weight, lo=0.0, strict=True)
     tol = _scalar("tol", tol, lo=0.0, strict=False)
-    if solver not in ("auto", "dense", "cg"):
-        raise ValueError(f"solver must be 'auto', 'dense' or 'cg', got {solver!r}")
     if targets is None and anchors is None:
         raise ValueError(
             "arap_solve needs targets (targets_idx, targets) or anchors: without them the result is only "
@@ -502,11 +508,7 @@ class ArapSolver:
             if anchor_weights is not None:
                 anchor_weights = _scalar("anchor_weights", anchor_weights, lo=0.0, strict=False)
             check_same_device(rest=rest, neighbors=nbr, targets_idx=targets_idx)
-        if weights is not None and weights.numel() and float(weights.min()) < 0:
-            raise ValueError("weights must be non-negative for arap_solve (the system must be positive definite)")
-        lam = _scalar("constraint_weight", constraint_weight, lo=0.0, strict=True)
-        if solver not in ("auto", "dense", "cg"):
-            raise ValueError(f"solver must be 'auto', 'dense' or 'cg', got {solver!r}")
+        lam = _check_system(weights, constraint_weight, solver)
         if targets_idx is None and anchor_weights is None:
             raise ValueError(
                 "ArapSolver needs targets_idx or anchor_weights: without them the result is only defined up to a "
