@@ -29,11 +29,11 @@ from __future__ import annotations
 import copy
 import warnings
 import weakref
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
-__all__ = ["CapturedCall", "GraphedModule", "graphed_module", "graph_differentiable", "relative_difference"]
+__all__ = ["CapturedCall", "GraphedModule", "graph_differentiable", "graphed_module", "relative_difference"]
 
 
 def relative_difference(got: torch.Tensor, want: torch.Tensor) -> float:
@@ -64,6 +64,20 @@ def graph_differentiable(eager: Callable, to_graph: torch.nn.Module, sample: tup
     # clones: the graph's static buffers are overwritten by the next replay
     err = max(relative_difference(out_g.detach().clone(), out_e), relative_difference(grad_g.detach().clone(), grad_e))
     return fn, err
+
+
+def record_check(owner, key, err: float, what: str) -> None:
+    """Store a capture's measured difference in ``owner.check_errors``; raise if it exceeds ``owner.check_tol``."""
+    owner.check_errors[key] = err
+    if not err <= owner.check_tol:
+        raise RuntimeError(f"graph replay differs from the eager {what} by {err:.3g}")
+
+
+def drop_graph(owner, key, exc: Exception, name: str) -> None:
+    """Mark ``key`` eager in ``owner.disabled`` for ``exc`` (a failed capture or check), with a warning."""
+    owner.disabled[key] = f"{type(exc).__name__}: {exc}"
+    warnings.warn(f"CUDA graph of {name} disabled for {key}: {owner.disabled[key]}; running it eagerly",
+                  RuntimeWarning, stacklevel=4)
 
 
 def _as_tuple(out):
@@ -154,11 +168,11 @@ class CapturedCall:
                     self.fn(*static_in)
             torch.cuda.current_stream(args[0].device).wait_stream(side)
             graph = torch.cuda.CUDAGraph()
-            # the outer stream context puts the current stream back even when a failed capture's capture_end()
+            # the stream context (exited last) puts the current stream back even when a failed capture's capture_end()
             # raises inside torch.cuda.graph's exit, before that exit restores the stream itself
-            with torch.cuda.stream(torch.cuda.current_stream(args[0].device)):
-                with torch.cuda.graph(graph), torch.no_grad():
-                    static_out = _as_tuple(self.fn(*static_in))
+            with torch.cuda.stream(torch.cuda.current_stream(args[0].device)), torch.cuda.graph(graph), \
+                    torch.no_grad():
+                static_out = _as_tuple(self.fn(*static_in))
             self.stats["captures"] += 1
             err = 0.0
             for inputs, want in ((args, ref), (probe_args, ref_probe)):
@@ -172,13 +186,9 @@ class CapturedCall:
                     if o.shape != w.shape:
                         raise RuntimeError(f"replay shape {tuple(o.shape)} != eager {tuple(w.shape)}")
                     err = max(err, relative_difference(o, w))
-            self.check_errors[key] = err
-            if not err <= self.check_tol:
-                raise RuntimeError(f"graph replay differs from the eager call by {err:.3g}")
+            record_check(self, key, err, "call")
         except Exception as exc:  # noqa: BLE001 - any capture failure falls back to the eager path
-            self.disabled[key] = f"{type(exc).__name__}: {exc}"
-            warnings.warn(f"CUDA graph of {self.name} disabled for {key}: {self.disabled[key]}; running it eagerly",
-                          RuntimeWarning, stacklevel=3)
+            drop_graph(self, key, exc, self.name)
             return result
         self._graphs[key] = (graph, static_in, static_out, single)
         return result
@@ -236,19 +246,15 @@ class GraphedModule:
             fn, err = graph_differentiable(self.module, copy.deepcopy(self.module),
                                            (x.detach().clone().requires_grad_(True),), (probe,), generator=gen)
             self.stats["captures"] += 1
-            self.check_errors[key] = err
-            if not err <= self.check_tol:
-                raise RuntimeError(f"graph replay differs from the eager module by {err:.3g}")
+            record_check(self, key, err, "module")
         except Exception as exc:  # noqa: BLE001 - any capture failure falls back to the eager path
-            self.disabled[key] = f"{type(exc).__name__}: {exc}"
-            warnings.warn(f"CUDA graph of {self.name} disabled for {key}: {self.disabled[key]}; running it eagerly",
-                          RuntimeWarning, stacklevel=3)
+            drop_graph(self, key, exc, self.name)
             return None
         self._graphs[key] = fn
         return fn
 
 
-_GRAPHED_MODULES: "weakref.WeakKeyDictionary[torch.nn.Module, GraphedModule]" = weakref.WeakKeyDictionary()
+_GRAPHED_MODULES: weakref.WeakKeyDictionary[torch.nn.Module, GraphedModule] = weakref.WeakKeyDictionary()
 
 
 def graphed_module(module: torch.nn.Module, name: str) -> GraphedModule:

@@ -21,11 +21,9 @@ shove step: forward, backward; next iteration's planes: forward, used by the nex
 
 from __future__ import annotations
 
-import warnings
-
 import torch
 
-from ..graphs import graph_differentiable
+from ..graphs import drop_graph, graph_differentiable, record_check
 
 __all__ = ["GraphedSynthesis"]
 
@@ -122,13 +120,9 @@ class GraphedSynthesis:
             fn, err = graph_differentiable(_Synth(self.generator, with_tex), _Synth(self.generator, with_tex),
                                            tuple(sample), tuple(probe), generator=gen)
             self.stats["captures"] += 1
-            self.check_errors[key] = err
-            if not err <= self.check_tol:
-                raise RuntimeError(f"graph replay differs from the eager synthesis by {err:.3g}")
+            record_check(self, key, err, "synthesis")
         except Exception as exc:  # noqa: BLE001 - any capture failure falls back to the eager path
-            self.disabled[key] = f"{type(exc).__name__}: {exc}"
-            warnings.warn(f"CUDA-graph synthesis disabled for {key}: {self.disabled[key]}; using the eager network",
-                          RuntimeWarning, stacklevel=3)
+            drop_graph(self, key, exc, "the tri-plane synthesis")
             return None
         self._graphs[key] = fn
         return fn
