@@ -466,7 +466,7 @@ class EditSession:
         self._mesh_banded = False  # whether _mesh_cache came from a narrow-band extraction
         self._band = self._band_key = None
         self._graphed = None  # GraphedSynthesis, made on the first CUDA run with cuda_graphs
-        self._steps: dict = {}  # the loop's CapturedCall steps (tracking, structure solve) by their config key
+        self._steps: dict = {}  # the handle tracking as CapturedCall, by its config key (the ARAP solve is per drag)
         self.timings: dict[str, float] | None = None  # set to {} to collect per-phase seconds (profile_edit.py)
         self.generator.ensure_tet_grid()
 
