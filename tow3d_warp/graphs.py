@@ -80,6 +80,14 @@ def drop_graph(owner, key, exc: Exception, name: str) -> None:
                   RuntimeWarning, stacklevel=4)
 
 
+def _replay(graph, static_in, inputs) -> None:
+    """Copy ``inputs`` into the graph's static inputs (outside autograd) and replay it."""
+    with torch.no_grad():
+        for s, a in zip(static_in, inputs):
+            s.copy_(a)
+    graph.replay()
+
+
 def _as_tuple(out):
     return (out,) if isinstance(out, torch.Tensor) else tuple(out)
 
@@ -134,10 +142,7 @@ class CapturedCall:
         if entry is None:
             return self._capture(key, args)
         graph, static_in, static_out, single = entry
-        with torch.no_grad():
-            for s, a in zip(static_in, args):
-                s.copy_(a)
-        graph.replay()
+        _replay(graph, static_in, args)
         self.stats["replayed"] += 1
         out = tuple(o.clone() for o in static_out)
         return out[0] if single else out
@@ -176,10 +181,7 @@ class CapturedCall:
             self.stats["captures"] += 1
             err = 0.0
             for inputs, want in ((args, ref), (probe_args, ref_probe)):
-                with torch.no_grad():
-                    for s, a in zip(static_in, inputs):
-                        s.copy_(a)
-                graph.replay()
+                _replay(graph, static_in, inputs)
                 if len(static_out) != len(want):
                     raise RuntimeError(f"the replay returned {len(static_out)} tensors, the eager call {len(want)}")
                 for o, w in zip(static_out, want):
