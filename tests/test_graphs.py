@@ -115,6 +115,9 @@ def test_captured_call_falls_back_when_capture_fails():
     assert cc.disabled and cc.stats["replayed"] == 0
     assert torch.cuda.current_stream() == torch.cuda.default_stream()  # the failed capture's stream is gone
     assert torch.equal(torch.arange(3.0, device="cuda") * 2, x * 2)  # and the device still works
+    # and so does its random generator (a capture that raised left it in capture mode: torch.rand failed with
+    # "Offset increment outside graph capture encountered unexpectedly" until graphs.reset_capture_state)
+    assert torch.rand(3, device="cuda").shape == (3,)
 
 
 @cuda

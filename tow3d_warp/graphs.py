@@ -74,10 +74,32 @@ def record_check(owner, key, err: float, what: str) -> None:
 
 
 def drop_graph(owner, key, exc: Exception, name: str) -> None:
-    """Mark ``key`` eager in ``owner.disabled`` for ``exc`` (a failed capture or check), with a warning."""
+    """Mark ``key`` eager in ``owner.disabled`` for ``exc`` (a failed capture or check), with a warning, and leave
+    torch's CUDA random generators usable again (:func:`reset_capture_state`)."""
     owner.disabled[key] = f"{type(exc).__name__}: {exc}"
+    reset_capture_state()
     warnings.warn(f"CUDA graph of {name} disabled for {key}: {owner.disabled[key]}; running it eagerly",
                   RuntimeWarning, stacklevel=4)
+
+
+def reset_capture_state() -> None:
+    """After a capture that failed part-way: one empty capture on the current device.
+
+    A capture that raises between its begin and its end leaves the device's default CUDA generator in capture
+    mode, and every later ``torch.rand`` on that device fails with "Offset increment outside graph capture
+    encountered unexpectedly" (seen on an H100 and an H200, torch 2.11: a failed capture's fallback ran, then
+    the next random tensor raised). An empty capture begins and ends capture mode cleanly, which clears it
+    (measured there: the same ``torch.rand`` succeeds after it). Errors are ignored: a device whose capture
+    cannot begin has no capture state to clear."""
+    if not torch.cuda.is_available() or not torch.cuda.is_initialized():
+        return
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "the CUDA graph is empty"
+            with torch.cuda.graph(torch.cuda.CUDAGraph()):
+                pass
+    except Exception:  # noqa: BLE001 - best effort; the caller is already on its eager fallback
+        pass
 
 
 def _replay(graph, static_in, inputs) -> None:
