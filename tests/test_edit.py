@@ -381,8 +381,14 @@ def test_edit_loop_graphs_match_eager_on_cuda():
         # float rounding differs (graphed convolutions, TF32): a tracked handle may pick a neighbouring lattice
         # candidate (0.004 apart), and the drag step is 0.01 an iteration
         torch.testing.assert_close(b.handles, a.handles, rtol=0, atol=5e-3)
-        for k in ("motion", "structure", "semantic"):
-            assert b.losses[k] == pytest.approx(a.losses[k], rel=0.1, abs=1e-3), k
+        # the first iteration's losses agree closely (measured on an H200: semantic 0.08106 eager, 0.08122
+        # graphed); later ones only loosely, and the semantic loss not at all: the eager CUDA loop itself is not
+        # deterministic (its backward kernels scatter gradients with atomic adds), and two eager runs of this
+        # edit measured semantic losses of 0.285 and 0.202 at iteration 5 while the handles stayed within 0.002
+        # of each other. The structure and motion losses stayed within 5 % there.
+        first = b.iteration <= 1
+        for k in ("motion", "structure") + (("semantic",) if first else ()):
+            assert b.losses[k] == pytest.approx(a.losses[k], rel=0.02 if first else 0.1, abs=1e-4), k
     from tow3d_warp.graphs import graphed_module
 
     steps = [v for v in sg._steps.values()] + [sg._drag.setup["arap"]]
