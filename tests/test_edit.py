@@ -286,12 +286,17 @@ def _track_reference(session, drag, ws_geo, planes_geo, config):
     coarse = lattice_offsets(max(1, int(round(config.search_radius / config.search_step))), config.search_step)
     coarse = coarse[coarse.norm(dim=1) <= config.search_radius + 1e-9]
     levels = [coarse, lattice_offsets(4, config.search_step / 4), lattice_offsets(4, config.search_step / 16)]
+    r, h = config.track_patch_radius, config.track_patch_spacing
+    patch = [torch.tensor([i, j, k], dtype=torch.float32) * h
+             for i in range(-r, r + 1) for j in range(-r, r + 1) for k in range(-r, r + 1)]
     out = []
     for i in range(drag.handles.shape[0]):
         p = drag.handles[i]
+        desc0 = torch.cat([g.sample_features(drag.planes0, (drag.handles0[i] + o)[None])[0, 0] for o in patch])
         for offs in levels:
             cand = (p[None] + offs.to(p)).clamp(lo, hi)
-            score = (g.sample_features(planes_geo, cand)[0] - drag.feat0[i]).abs().sum(-1)
+            desc = torch.cat([g.sample_features(planes_geo, (cand + o).clamp(lo, hi))[0] for o in patch], 1)
+            score = (desc - desc0).abs().sum(-1)
             near = g.sdf(ws_geo, cand, planes_geo)[0, :, 0].abs() <= config.surface_band
             if near.any():
                 score[~near] = math.inf
@@ -300,7 +305,8 @@ def _track_reference(session, drag, ws_geo, planes_geo, config):
     return torch.stack(out)
 
 
-def test_batched_tracking_matches_per_handle_reference(chair):
+@pytest.mark.parametrize("patch_radius", [0, 1])
+def test_batched_tracking_matches_per_handle_reference(chair, patch_radius):
     s = EditSession(chair, seed=3)
     v = s.mesh.verts
     hs = torch.stack([v[v[:, 1].argmax()], v[v[:, 0].argmin()]])
@@ -310,14 +316,18 @@ def test_batched_tracking_matches_per_handle_reference(chair):
     ws[:, 4:] += 0.05 * torch.randn(ws[:, 4:].shape, generator=torch.Generator().manual_seed(1))  # a changed shape
     with torch.no_grad():
         planes = s.generator.synthesize(ws, None).geo
-        cfg = EditConfig(track_project=0)
+        cfg = EditConfig(track_project=0, track_patch_radius=patch_radius)
         got = s._track_handles(drag, ws, planes, cfg)
         want = _track_reference(s, drag, ws, planes, cfg)
-        projected = s._track_handles(drag, ws, planes, EditConfig(track_project=2))
+        projected = s._track_handles(drag, ws, planes, cfg.replace(track_project=2))
         level = lambda p: (s.generator.sdf(ws, p, planes)[0, :, 0] - drag.sdf0).abs()  # noqa: E731
         before, after = level(got), level(projected)
     assert not torch.equal(got, drag.handles0)  # the shape changed, so the handles moved
     assert torch.allclose(got, want, atol=1e-6), (got, want)
+    if patch_radius:  # the patch descriptor is not the point feature under another name
+        with torch.no_grad():
+            point = s._track_handles(drag, ws, planes, cfg.replace(track_patch_radius=0))
+        assert not torch.allclose(got, point, atol=1e-4), (got, point)
     # the Newton steps put the tracked handles back on the handle's level set (they started up to the band off it)
     assert (after < 1e-4).all() and (after < before).all(), (before, after)
     assert ((projected - got).norm(dim=1) <= 2 * EditConfig().surface_band + 1e-6).all()

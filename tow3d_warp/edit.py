@@ -163,6 +163,9 @@ class EditConfig:
         track_project: Newton steps that move the tracked handle back onto the surface after the feature match
             (onto the SDF level set through the initial handle; each at most ``surface_band`` long), so that the
             tracked handle is a surface point, not one up to ``surface_band`` off it (0: off).
+        track_patch_radius, track_patch_spacing: the tracker's descriptor: 0 (the default) compares the point
+            feature (DragGAN's); r > 0 compares the features of a (2r + 1)^3 lattice of that spacing around each
+            candidate with those around the initial handle (docs/METHOD.md has the measurement behind the default).
         snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
     Shove globally
         structure, semantic: the two modules (both off = the Drag3D baseline).
@@ -201,6 +204,8 @@ class EditConfig:
     search_step: float = 0.004
     surface_band: float = 0.01
     track_project: int = 2
+    track_patch_radius: int = 0
+    track_patch_spacing: float = 0.0156
     snap_tolerance: float = 0.03
     structure: bool = True
     semantic: bool = True
@@ -238,12 +243,13 @@ class EditConfig:
                                 f"{kind}, got {v!r}")
 
         for name in ("lr", "shove_lr", "step_size", "patch_spacing", "search_radius", "search_step",
-                     "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius"):
+                     "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
+                     "track_patch_spacing"):
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
-                     "mesh_band", "track_project"):
+                     "mesh_band", "track_project", "track_patch_radius"):
             pos(name, integer=True, allow_zero=True)
         for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh"):
             pos(name, integer=True)
@@ -1039,12 +1045,14 @@ class EditSession:
                        config: EditConfig) -> torch.Tensor:
         """Point tracking, all handles at once and without a host synchronisation: three lattice levels (the
         coarse window of radius ``search_radius``, then 4x and 16x finer 9^3 lattices around the best point),
-        each keeping the candidate nearest to the handle's initial feature among those with |sdf| <=
+        each keeping the candidate nearest to the handle's initial feature (or, with ``track_patch_radius``, its
+        feature patch) in L1 among those with |sdf| <=
         ``surface_band`` (all candidates when none is that near); then ``track_project`` Newton steps onto the
         surface. On CUDA with ``cuda_graphs`` it is replayed from a CUDA graph (``tow3d_warp.graphs``)."""
         g = self.generator
         key = ("track", config.search_radius, config.search_step, config.surface_band, config.track_project,
-               config.cuda_graphs, g.sampler, g.tet_verts.data_ptr())  # the grid's bounds are read by the graph
+               config.track_patch_radius, config.track_patch_spacing, config.cuda_graphs, g.sampler,
+               g.tet_verts.data_ptr())  # the grid's bounds are read by the graph
         fn = self._steps.get(key)
         if fn is None:
             from .graphs import CapturedCall
@@ -1056,24 +1064,36 @@ class EditSession:
             levels = (coarse, lattice_offsets(4, config.search_step / 4, device=self.device),
                       lattice_offsets(4, config.search_step / 16, device=self.device))
 
+            poffs = lattice_offsets(config.track_patch_radius, config.track_patch_spacing, device=self.device)
+
             def track(handles, ws, planes, feat0, sdf0):
-                return self._track_fn(handles, ws, planes, feat0, sdf0, levels, lo, hi, config)
+                return self._track_fn(handles, ws, planes, feat0, sdf0, levels, poffs, lo, hi, config)
 
             fn = CapturedCall(track, "handle tracking", enabled=config.cuda_graphs)
             self._steps[key] = fn
-        return fn(drag.handles, ws_geo, planes_geo, drag.feat0, drag.sdf0)
+        pkey = ("track_patch", config.track_patch_radius, config.track_patch_spacing)
+        if drag.setup.get("track_patch") != pkey:  # the initial handles' descriptors: (n, P, C), P = 1 or (2r+1)^3
+            poffs = lattice_offsets(config.track_patch_radius, config.track_patch_spacing, device=self.device)
+            with torch.no_grad():
+                pts = (drag.handles0[:, None, :] + poffs[None]).reshape(-1, 3)
+                drag.setup["track_feat0"] = g.sample_features(drag.planes0, pts)[0].reshape(
+                    drag.handles0.shape[0], poffs.shape[0], -1)
+            drag.setup["track_patch"] = pkey
+        return fn(drag.handles, ws_geo, planes_geo, drag.setup["track_feat0"], drag.sdf0)
 
-    def _track_fn(self, handles, ws_geo, planes_geo, feat0, sdf0, levels, lo, hi, config) -> torch.Tensor:
+    def _track_fn(self, handles, ws_geo, planes_geo, feat0, sdf0, levels, poffs, lo, hi, config) -> torch.Tensor:
         g = self.generator
         p = handles.clone()
         n = p.shape[0]
         rows = torch.arange(n, device=p.device)
+        P = poffs.shape[0]
         for offs in levels:
+            K = offs.shape[0]
             cand = (p[:, None, :] + offs[None]).clamp(lo, hi)  # (n, K, 3)
-            flat = cand.reshape(-1, 3)
-            feat = g.sample_features(planes_geo, flat)  # (1, n K, C), also the SDF's input
-            score = (feat[0].reshape(n, offs.shape[0], -1) - feat0[:, None, :]).abs().sum(-1)
-            sdf = g.sdf_from_features(ws_geo, feat)[0, :, 0].reshape(n, offs.shape[0])
+            flat = (cand[:, :, None, :] + poffs[None, None]).reshape(-1, 3).clamp(lo, hi)  # (n K P, 3), centre first
+            feat = g.sample_features(planes_geo, flat)[0].reshape(n, K, P, -1)
+            score = (feat - feat0[:, None, :, :]).abs().sum((-1, -2))
+            sdf = g.sdf_from_features(ws_geo, feat[:, :, 0].reshape(1, n * K, -1))[0, :, 0].reshape(n, K)
             near = sdf.abs() <= config.surface_band
             near = near | ~near.any(1, keepdim=True)  # no candidate near the surface: all of them
             score = torch.where(near, score, torch.full_like(score, math.inf))
