@@ -292,7 +292,8 @@ def _track_reference(session, drag, ws_geo, planes_geo, config):
     out = []
     for i in range(drag.handles.shape[0]):
         p = drag.handles[i]
-        desc0 = torch.cat([g.sample_features(drag.planes0, (drag.handles0[i] + o)[None])[0, 0] for o in patch])
+        desc0 = torch.cat([g.sample_features(drag.planes0, (drag.handles0[i] + o).clamp(lo, hi)[None])[0, 0]
+                           for o in patch])
         for offs in levels:
             cand = (p[None] + offs.to(p)).clamp(lo, hi)
             desc = torch.cat([g.sample_features(planes_geo, (cand + o).clamp(lo, hi))[0] for o in patch], 1)

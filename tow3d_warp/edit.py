@@ -1075,7 +1075,8 @@ class EditSession:
         if drag.setup.get("track_patch") != pkey:  # the initial handles' descriptors: (n, P, C), P = 1 or (2r+1)^3
             poffs = lattice_offsets(config.track_patch_radius, config.track_patch_spacing, device=self.device)
             with torch.no_grad():
-                pts = (drag.handles0[:, None, :] + poffs[None]).reshape(-1, 3)
+                lo, hi = self.bounds()
+                pts = (drag.handles0[:, None, :] + poffs[None]).reshape(-1, 3).clamp(lo, hi)  # as the candidates'
                 drag.setup["track_feat0"] = g.sample_features(drag.planes0, pts)[0].reshape(
                     drag.handles0.shape[0], poffs.shape[0], -1)
             drag.setup["track_patch"] = pkey
