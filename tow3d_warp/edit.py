@@ -412,7 +412,6 @@ class _Drag:
     ws_tex0: torch.Tensor
     mesh0: GeneratedMesh
     planes0: torch.Tensor
-    feat0: torch.Tensor  # (n, C) initial handle features
     handles: torch.Tensor  # current tracked handles
     sdf0: torch.Tensor  # (n,) SDF at the handles on the first shape (the level the tracker projects onto)
     structure0: torch.Tensor | None = None
@@ -598,10 +597,9 @@ class EditSession:
         g = self.generator
         with torch.no_grad():
             planes0 = g.synthesize(self._ws_geo, None).geo
-            feat0 = g.sample_features(planes0, handles)[0]
             sdf0 = g.sdf(self._ws_geo, handles, planes0)[0, :, 0]
         drag = _Drag(targets=targets, handles0=handles.clone(), snap=snap, ws_geo0=self._ws_geo.clone(),
-                     ws_tex0=self._ws_tex.clone(), mesh0=self.mesh, planes0=planes0, feat0=feat0,
+                     ws_tex0=self._ws_tex.clone(), mesh0=self.mesh, planes0=planes0,
                      handles=handles.clone(), sdf0=sdf0)
         self._undo.append((self._ws_geo.clone(), self._ws_tex.clone(), self._mesh_cache))
         return drag
