@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, config_for_method)
+from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, boosted_lr, config_for_method)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -101,6 +101,72 @@ def test_config_errors():
         KeepRegion.sphere((0, 0, 0), 0.0)
     with pytest.raises(EditError, match="method 'drag3d' has structure=False, but the config says structure=True"):
         config_for_method("drag3d", structure=True)
+
+
+def _boost_reference(lr, history, it, lr_boost, lr_max, window, max_iters, stop):
+    """The adaptive-rate rule restated: check on multiples of the window; boost when the window's pace, kept for
+    the iterations left, covers less than twice the distance still to go."""
+    if lr_boost == 1 or lr >= lr_max or it == 0 or it % window:
+        return lr
+    covered = (history[it - window] - history[it]) / window * (max_iters - it)
+    if history[it] <= stop or covered >= 2 * (history[it] - stop):
+        return lr
+    return min(lr * lr_boost, lr_max)
+
+
+def test_boosted_lr_rule():
+    c = EditConfig(max_iters=100, boost_window=5, lr=1e-3, lr_boost=3.0, lr_max=5e-3)
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        it = int(rng.integers(1, 100))
+        hist = list(np.cumsum(rng.uniform(-0.001, 0.004, it + 1))[::-1] + 0.0005)
+        lr = float(rng.choice([1e-3, 3e-3, 5e-3]))
+        want = _boost_reference(lr, hist, it, 3.0, 5e-3, 5, 100, 1e-3)
+        assert boosted_lr(lr, hist, it, c) == pytest.approx(want, rel=0, abs=0), (it, hist[-6:], lr)
+    # the cases by hand: a stalled drag at a check speeds up, capped; a drag on pace, off-check or done does not
+    stalled = [0.05] * 11
+    assert boosted_lr(1e-3, stalled, 10, c) == 3e-3 and boosted_lr(3e-3, stalled, 10, c) == 5e-3
+    assert boosted_lr(1e-3, stalled[:10], 9, c) == 1e-3
+    on_pace = [0.05 - 0.002 * k for k in range(11)]  # 0.002 / it over 90 iterations left covers 0.18 >= 2 x 0.029
+    assert boosted_lr(1e-3, on_pace, 10, c) == 1e-3
+    assert boosted_lr(1e-3, stalled, 10, c.replace(lr_boost=1.0)) == 1e-3
+    assert boosted_lr(1e-3, [0.0009] * 11, 10, c) == 1e-3
+
+
+def test_adaptive_rate_in_a_run(chair):
+    """The states report the drag step's rate; it follows the rule on the run's own distances, and the boosted
+    rate is the one the optimiser uses (the first iterations equal a fixed-rate run's, later ones do not)."""
+    cfg = config_for_method("drag3d", max_iters=6, boost_window=2, lr=1e-3, lr_boost=4.0, lr_max=1.6e-2)
+
+    def run(config):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], (t + torch.tensor([0.0, 0.2, 0.0])).clamp(max=0.49)[None])  # far: it must stall
+        return _run(s, config)
+
+    boosted, fixed = run(cfg), run(cfg.replace(lr_boost=1.0))
+    hist = [st.max_distance for st in boosted]
+    lr, want = cfg.lr, []
+    for it in range(1, len(boosted)):
+        want.append(lr)
+        lr = _boost_reference(lr, hist, it, cfg.lr_boost, cfg.lr_max, cfg.boost_window, cfg.max_iters,
+                              cfg.stop_distance)
+    assert boosted[0].lr is None and [st.lr for st in boosted[1:]] == pytest.approx(want, rel=1e-12)
+    assert max(want) > cfg.lr, want  # the far drag was boosted at least once
+    assert all(st.lr == cfg.lr for st in fixed[1:])
+    first_boost = next(i for i, v in enumerate(want) if v > cfg.lr) + 1  # the first iteration at a higher rate
+    for a, b in zip(boosted[:first_boost], fixed[:first_boost]):
+        assert torch.equal(a.handles, b.handles)
+    assert not torch.equal(boosted[-1].mesh.verts, fixed[-1].mesh.verts)
+
+
+def test_adaptive_rate_config_errors():
+    with pytest.raises(EditError, match=r"^EditConfig.lr_boost must be a number >= 1 \(1: a fixed rate\), got 0.5$"):
+        EditConfig(lr_boost=0.5)
+    with pytest.raises(EditError, match=r"^EditConfig.boost_window must be a positive integer, got 0$"):
+        EditConfig(boost_window=0)
+    with pytest.raises(EditError, match=r"^EditConfig.lr_max must be a positive number, got nan$"):
+        EditConfig(lr_max=float("nan"))
 
 
 # ----------------------------------------------------------------------------------------------- input checks

@@ -302,6 +302,13 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert eval_main(_args(out)[:-2] + ["--out", str(out), "--max-iters", "3"]) == 2
     err = capsys.readouterr().err
     assert "was written with other settings (max_iters 2 there, 3 here)" in err
+    # so is a resume after a change of the engine's EditConfig defaults (not only of --set overrides)
+    was = runner_mod.edit_defaults_digest()
+    monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda: "0" * 12)
+    assert eval_main(_args(out)) == 2
+    assert (f"was written with other settings (edit_defaults {was!r} there, '000000000000' here)"
+            in capsys.readouterr().err)
+    monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda: was)
 
     # 4) the two methods' entries as if run in two processes, merged back into one folder
     import shutil

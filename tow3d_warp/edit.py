@@ -149,7 +149,14 @@ class EditConfig:
     [-0.5, 0.5]^3 for the default models; one tri-plane texel of a 64^2 plane is 1/64 = 0.0156).
 
     Optimisation
-        lr: Adam learning rate of the drag step (the paper's 2e-3).
+        lr: Adam learning rate of the drag step at the start of a run (the paper's 2e-3).
+        lr_boost, lr_max, boost_window: the drag step's adaptive rate. Every ``boost_window`` iterations the run
+            checks its pace: if the largest handle-target distance, falling as fast as it did over the last
+            ``boost_window`` iterations, would not get within ``stop_distance`` of the target twice over before
+            ``max_iters``, the drag step's rate is multiplied by ``lr_boost`` (at most ``lr_max``; a cap below
+            ``lr`` means no boost). A drag that keeps its pace keeps the paper's rate; one that stalls (the shove
+            holding it, or a slow part of the latent) speeds up. ``lr_boost`` = 1 keeps the rate fixed
+            (docs/METHOD.md has the measurement).
         shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
         rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
             freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
@@ -193,6 +200,9 @@ class EditConfig:
     """
 
     lr: float = 2e-3
+    lr_boost: float = 2.0
+    lr_max: float = 8e-3
+    boost_window: int = 10
     shove_lr: float = 2e-3
     rows: tuple = (4, None)
     max_iters: int = 200
@@ -242,7 +252,7 @@ class EditConfig:
                 raise EditError(f"EditConfig.{name} must be a {'non-negative' if allow_zero else 'positive'} "
                                 f"{kind}, got {v!r}")
 
-        for name in ("lr", "shove_lr", "step_size", "patch_spacing", "search_radius", "search_step",
+        for name in ("lr", "lr_max", "shove_lr", "step_size", "patch_spacing", "search_radius", "search_step",
                      "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
                      "track_patch_spacing"):
             pos(name)
@@ -251,8 +261,11 @@ class EditConfig:
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
             pos(name, integer=True, allow_zero=True)
-        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh"):
+        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window"):
             pos(name, integer=True)
+        if (not isinstance(self.lr_boost, (int, float)) or isinstance(self.lr_boost, bool)
+                or not math.isfinite(self.lr_boost) or self.lr_boost < 1):
+            raise EditError(f"EditConfig.lr_boost must be a number >= 1 (1: a fixed rate), got {self.lr_boost!r}")
         if self.search_step > self.search_radius:
             raise EditError(f"EditConfig.search_step ({self.search_step}) must not exceed search_radius "
                             f"({self.search_radius})")
@@ -379,7 +392,8 @@ class IterationState:
     semantic are measured on the shape before this iteration's shove step; 0 when the module is off);
     mesh: the current GeneratedMesh (detached; None for the intermediate states of ``run(meshes=False)``);
     structure: (m, 3) tracked structure points or None;
-    time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped".
+    time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
+    lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for iteration 0).
     """
 
     iteration: int
@@ -391,6 +405,7 @@ class IterationState:
     structure: torch.Tensor | None
     time_s: float
     stop_reason: str | None = None
+    lr: float | None = None
 
     @property
     def max_distance(self) -> float:
@@ -701,6 +716,8 @@ class EditSession:
         losses0["total"] = sum(losses0.values())
         state = self._state(drag.iterations, drag, losses0, self.mesh, t0)
         reason = self._reason(state.max_distance, config, 0)
+        lr_now = config.lr
+        distance_history = [state.max_distance]  # the largest handle-target distance after each iteration
         if reason is not None:
             yield dataclasses.replace(state, stop_reason=reason)
             return
@@ -797,7 +814,15 @@ class EditSession:
                     self._ws_geo = new_ws
                     drag.iterations += 1
                 dist_now = (drag.handles - drag.targets).norm(dim=1)
-                reason = self._reason(float(dist_now.max()) if dist_now.numel() else 0.0, config, it)
+                max_now = float(dist_now.max()) if dist_now.numel() else 0.0
+                reason = self._reason(max_now, config, it)
+                lr_used = lr_now
+                distance_history.append(max_now)
+                if reason is None:
+                    lr_now = boosted_lr(lr_now, distance_history, it, config)
+                    if lr_now != lr_used:
+                        for group in opt.param_groups:
+                            group["lr"] = lr_now
                 mesh_now = None
                 with torch.no_grad(), self._phase("mesh"):
                     if meshes:
@@ -808,7 +833,7 @@ class EditSession:
                 self._mesh_cache = mesh_now
                 self._mesh_banded = (mesh_now is not None and reason is None and band is not None
                                      and band.since_full > 0)
-                state = self._state(drag.iterations, drag, losses, mesh_now, t0)
+                state = dataclasses.replace(self._state(drag.iterations, drag, losses, mesh_now, t0), lr=lr_used)
             if reason is not None:
                 planes_next = None
                 yield dataclasses.replace(state, stop_reason=reason)
@@ -1117,6 +1142,27 @@ class EditSession:
         norm = step.norm(dim=1, keepdim=True)
         step = torch.where(g2 > 1e-12, step * (max_step / norm.clamp_min(1e-12)).clamp(max=1.0), torch.zeros_like(step))
         return p + step
+
+
+_BOOST_MARGIN = 2.0
+
+
+def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
+    """The drag step's learning rate after iteration ``it`` of a run (``EditConfig.lr_boost``).
+
+    ``history[k]`` is the largest handle-target distance after iteration k of this run (k = 0: before the first
+    step), so ``history[it]`` is the current one. On every ``boost_window``-th iteration, the pace over the
+    window, (history[it - w] - history[it]) / w, is projected over the iterations left (``max_iters - it``); if
+    that covers less than twice the distance still to go (to ``stop_distance``), the rate is multiplied by
+    ``lr_boost`` and capped at ``lr_max``. Otherwise, and between checks, it is returned unchanged."""
+    w = config.boost_window
+    if config.lr_boost <= 1 or lr >= config.lr_max or it < w or it % w != 0:
+        return lr
+    pace = (history[it - w] - history[it]) / w
+    to_go = history[it] - config.stop_distance
+    if to_go <= 0 or pace * (config.max_iters - it) >= _BOOST_MARGIN * to_go:
+        return lr
+    return min(lr * config.lr_boost, config.lr_max)
 
 
 def _path_falloff(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float):

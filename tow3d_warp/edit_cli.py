@@ -88,7 +88,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-structure", action="store_true", help="turn the structure adaption module off")
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
     p.add_argument("--max-iters", type=int, default=None, help="iteration limit (default 200)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate of the drag step (default 2e-3)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate the drag step starts at (default 2e-3; it rises up to "
+                        "lr_max = 8e-3 when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")
     p.add_argument("--keep-sphere", nargs=4, type=float, metavar=("X", "Y", "Z", "R"), default=None,
                    help="hold the shape inside this sphere fixed")
     p.add_argument("--keep-box", nargs=6, type=float, metavar=("X", "Y", "Z", "HX", "HY", "HZ"), default=None,
@@ -335,6 +336,8 @@ def _write_state(writer, frame: int, state) -> None:
     scalars["max_distance"] = state.max_distance
     scalars["iteration"] = float(state.iteration)
     scalars["time_s"] = float(state.time_s)
+    if state.lr is not None:  # the drag step's rate (EditConfig.lr_boost)
+        scalars["drag_lr"] = float(state.lr)
     writer.write_frame(frame, m.verts, m.faces, ((m.rgb + 1) / 2).clamp(0, 1), handles=state.handles,
                        targets=state.targets, structure=state.structure, scalars=scalars,
                        arrays={"distances": state.distances})

@@ -912,6 +912,8 @@ class EditorServer:
             scalars["max_distance"] = float(state.max_distance)
             scalars["iteration"] = float(state.iteration)
             scalars["time_s"] = float(state.time_s)
+            if state.lr is not None:  # the drag step's rate (EditConfig.lr_boost)
+                scalars["drag_lr"] = float(state.lr)
             arrays = {"distances": _np(state.distances, np.float64)}
             handles, targets = state.handles, state.targets
         else:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import hashlib
 import json
 import math
 import sys
@@ -98,10 +99,20 @@ class EvalSettings:
     progress: bool = True
 
     def key(self) -> dict:
-        """The settings that change an entry's numbers (a resumed run must match them)."""
+        """The settings that change an entry's numbers (a resumed run must match them). ``edit_defaults`` is a
+        digest of the engine's EditConfig defaults, so that entries from before a change of a default (not only
+        of ``--set`` overrides) are not mixed with later ones."""
         return {"max_iters": self.max_iters, "n_views": self.n_views, "render_resolution": self.render_resolution,
                 "surface_points": self.surface_points, "config": dict(sorted(self.config.items())),
-                "lpips": self.lpips_weights is not None}
+                "lpips": self.lpips_weights is not None, "edit_defaults": edit_defaults_digest()}
+
+
+def edit_defaults_digest() -> str:
+    """12 hex digits of the sha256 of the default EditConfig (its JSON, without the method switches)."""
+    from ..edit import EditConfig
+
+    d = {k: v for k, v in EditConfig().to_dict().items() if k not in ("structure", "semantic", "method")}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def entry_key(task_id: str, method: str) -> str:
@@ -415,7 +426,8 @@ class _Runner:
                      reached=bool(last.max_distance <= cfg.stop_distance),
                      initial_distances=first.distances.tolist(), final_distances=last.distances.tolist(),
                      final_max_distance=last.max_distance, wall_time_s=wall,
-                     time_per_iteration_s=wall / max(1, last.iteration), final_losses=dict(last.losses))
+                     time_per_iteration_s=wall / max(1, last.iteration), final_losses=dict(last.losses),
+                     final_lr=last.lr)
         if mesh.faces.shape[0]:
             _, d_surf, _ = closest_points_on_mesh(last.targets, mesh.verts, mesh.faces)
             entry["target_surface_distances"] = d_surf.tolist()
