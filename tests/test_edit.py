@@ -103,22 +103,22 @@ def test_config_errors():
         config_for_method("drag3d", structure=True)
 
 
-def _boost_reference(lr, history, it, lr_boost, lr_max, window, max_iters, stop):
+def _boost_reference(lr, history, it, lr_boost, lr_max, window, horizon, stop):
     """The adaptive-rate rule restated: check on multiples of the window; boost when the window's pace, kept for
-    the iterations left, covers less than twice the distance still to go."""
+    the iterations left to the horizon (one window at least), covers less than twice the distance still to go."""
     if lr_boost == 1 or lr >= lr_max or it == 0 or it % window:
         return lr
-    covered = (history[it - window] - history[it]) / window * (max_iters - it)
+    covered = (history[it - window] - history[it]) / window * max(horizon - it, window)
     if history[it] <= stop or covered >= 2 * (history[it] - stop):
         return lr
     return min(lr * lr_boost, lr_max)
 
 
 def test_boosted_lr_rule():
-    c = EditConfig(max_iters=100, boost_window=5, lr=1e-3, lr_boost=3.0, lr_max=5e-3)
+    c = EditConfig(max_iters=7, boost_horizon=100, boost_window=5, lr=1e-3, lr_boost=3.0, lr_max=5e-3)
     rng = np.random.default_rng(4)
     for _ in range(300):
-        it = int(rng.integers(1, 100))
+        it = int(rng.integers(1, 130))
         hist = list(np.cumsum(rng.uniform(-0.001, 0.004, it + 1))[::-1] + 0.0005)
         lr = float(rng.choice([1e-3, 3e-3, 5e-3]))
         want = _boost_reference(lr, hist, it, 3.0, 5e-3, 5, 100, 1e-3)
@@ -136,7 +136,8 @@ def test_boosted_lr_rule():
 def test_adaptive_rate_in_a_run(chair):
     """The states report the drag step's rate; it follows the rule on the run's own distances, and the boosted
     rate is the one the optimiser uses (the first iterations equal a fixed-rate run's, later ones do not)."""
-    cfg = config_for_method("drag3d", max_iters=6, boost_window=2, lr=1e-3, lr_boost=4.0, lr_max=1.6e-2)
+    cfg = config_for_method("drag3d", max_iters=6, boost_window=2, boost_horizon=20, lr=1e-3, lr_boost=4.0,
+                            lr_max=1.6e-2)
 
     def run(config):
         s = EditSession(chair, seed=3)
@@ -149,7 +150,7 @@ def test_adaptive_rate_in_a_run(chair):
     lr, want = cfg.lr, []
     for it in range(1, len(boosted)):
         want.append(lr)
-        lr = _boost_reference(lr, hist, it, cfg.lr_boost, cfg.lr_max, cfg.boost_window, cfg.max_iters,
+        lr = _boost_reference(lr, hist, it, cfg.lr_boost, cfg.lr_max, cfg.boost_window, cfg.boost_horizon,
                               cfg.stop_distance)
     assert boosted[0].lr is None and [st.lr for st in boosted[1:]] == pytest.approx(want, rel=1e-12)
     assert max(want) > cfg.lr, want  # the far drag was boosted at least once
@@ -157,7 +158,11 @@ def test_adaptive_rate_in_a_run(chair):
     first_boost = next(i for i, v in enumerate(want) if v > cfg.lr) + 1  # the first iteration at a higher rate
     for a, b in zip(boosted[:first_boost], fixed[:first_boost]):
         assert torch.equal(a.handles, b.handles)
+    assert not torch.equal(boosted[first_boost].handles, fixed[first_boost].handles)  # its first step moves further
     assert not torch.equal(boosted[-1].mesh.verts, fixed[-1].mesh.verts)
+    # a limit beyond the horizon does not change the run up to the shorter one's end
+    longer = run(cfg.replace(max_iters=9))
+    assert [st.lr for st in longer[1:len(boosted)]] == [st.lr for st in boosted[1:]]
 
 
 def test_adaptive_rate_config_errors():

@@ -52,6 +52,7 @@ def test_stage_frames_equal_states(chair, handle, tmp_path):
         np.testing.assert_array_equal(fd.handles, st.handles.numpy())
         np.testing.assert_array_equal(fd.structure, st.structure.numpy())
         assert fd.scalars["max_distance"] == pytest.approx(st.max_distance, rel=1e-12)
+        assert fd.scalars.get("drag_lr") == st.lr and (st.lr is None) == (k == 0)  # the drag step's rate
         np.testing.assert_allclose(fd.arrays["distances"], st.distances.numpy(), rtol=1e-7)
     # frame 0 is the unedited mesh
     np.testing.assert_array_equal(tl.frame(0).verts, chair.mesh(3).verts.numpy())

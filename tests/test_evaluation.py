@@ -303,12 +303,23 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "was written with other settings (max_iters 2 there, 3 here)" in err
     # so is a resume after a change of the engine's EditConfig defaults (not only of --set overrides)
-    was = runner_mod.edit_defaults_digest()
+    digest = runner_mod.edit_defaults_digest
+    was = digest()
     monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda: "0" * 12)
     assert eval_main(_args(out)) == 2
-    assert (f"was written with other settings (edit_defaults {was!r} there, '000000000000' here)"
-            in capsys.readouterr().err)
-    monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda: was)
+    assert (f"its entries were computed with other EditConfig defaults (digest {was}; this engine's are "
+            f"000000000000); use another --out" in capsys.readouterr().err)
+    # ... while the report alone, which runs no edit, is still written from it
+    assert eval_main(_args(out, "--report-only")) == 0
+    monkeypatch.setattr(runner_mod, "edit_defaults_digest", digest)
+    # the digest follows the defaults
+    import tow3d_warp.edit as edit_mod
+
+    real_config = edit_mod.EditConfig
+    monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(lr_boost=1.0))
+    assert digest() != was
+    monkeypatch.setattr(edit_mod, "EditConfig", real_config)
+    assert digest() == was
 
     # 4) the two methods' entries as if run in two processes, merged back into one folder
     import shutil
@@ -365,6 +376,11 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert merge(parts["tow3d"]) == 2
     err = capsys.readouterr().err
     assert "was run with other settings than" in err and "(differ: max_iters)" in err
+    del bad["settings"]["edit_defaults"]  # a folder from before the digest was recorded
+    (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
+    assert merge(parts["tow3d"]) == 2
+    assert ("its entries were computed with other EditConfig defaults (none recorded: written before the results "
+            "recorded the defaults' digest) than") in capsys.readouterr().err
     assert (merged / "results.json").read_text() == before
     assert merge(tmp_path / "nope") == 2
     assert f"--merge-from {tmp_path / 'nope'}: no results.json there" in capsys.readouterr().err

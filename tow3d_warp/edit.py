@@ -150,13 +150,14 @@ class EditConfig:
 
     Optimisation
         lr: Adam learning rate of the drag step at the start of a run (the paper's 2e-3).
-        lr_boost, lr_max, boost_window: the drag step's adaptive rate. Every ``boost_window`` iterations the run
-            checks its pace: if the largest handle-target distance, falling as fast as it did over the last
-            ``boost_window`` iterations, would not get within ``stop_distance`` of the target twice over before
-            ``max_iters``, the drag step's rate is multiplied by ``lr_boost`` (at most ``lr_max``; a cap below
-            ``lr`` means no boost). A drag that keeps its pace keeps the paper's rate; one that stalls (the shove
-            holding it, or a slow part of the latent) speeds up. ``lr_boost`` = 1 keeps the rate fixed
-            (docs/METHOD.md has the measurement).
+        lr_boost, lr_max, boost_window, boost_horizon: the drag step's adaptive rate. Every ``boost_window``
+            iterations the run checks its pace: if the largest handle-target distance, falling as fast as it did
+            over the last ``boost_window`` iterations, would not get within ``stop_distance`` of the target twice
+            over by iteration ``boost_horizon`` of the run (at least one window ahead; not tied to ``max_iters``,
+            so a longer limit does not change the run), the drag step's rate is multiplied by ``lr_boost`` (at
+            most ``lr_max``; a cap below ``lr`` means no boost). Each ``run()`` call starts again at ``lr``. A
+            drag that keeps its pace keeps the paper's rate; one that stalls (the shove holding it, or a slow part
+            of the latent) speeds up. ``lr_boost`` = 1 keeps the rate fixed (docs/METHOD.md has the measurement).
         shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
         rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
             freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
@@ -203,6 +204,7 @@ class EditConfig:
     lr_boost: float = 2.0
     lr_max: float = 8e-3
     boost_window: int = 10
+    boost_horizon: int = 200
     shove_lr: float = 2e-3
     rows: tuple = (4, None)
     max_iters: int = 200
@@ -261,7 +263,8 @@ class EditConfig:
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
             pos(name, integer=True, allow_zero=True)
-        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window"):
+        for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window",
+                     "boost_horizon"):
             pos(name, integer=True)
         if (not isinstance(self.lr_boost, (int, float)) or isinstance(self.lr_boost, bool)
                 or not math.isfinite(self.lr_boost) or self.lr_boost < 1):
@@ -393,7 +396,8 @@ class IterationState:
     mesh: the current GeneratedMesh (detached; None for the intermediate states of ``run(meshes=False)``);
     structure: (m, 3) tracked structure points or None;
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
-    lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for iteration 0).
+    lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for the first state a
+    ``run()`` call yields, the shape it starts from).
     """
 
     iteration: int
@@ -1152,15 +1156,16 @@ def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
 
     ``history[k]`` is the largest handle-target distance after iteration k of this run (k = 0: before the first
     step), so ``history[it]`` is the current one. On every ``boost_window``-th iteration, the pace over the
-    window, (history[it - w] - history[it]) / w, is projected over the iterations left (``max_iters - it``); if
-    that covers less than twice the distance still to go (to ``stop_distance``), the rate is multiplied by
-    ``lr_boost`` and capped at ``lr_max``. Otherwise, and between checks, it is returned unchanged."""
+    window, (history[it - w] - history[it]) / w, is projected over the iterations left to the horizon
+    (``max(boost_horizon - it, w)``); if that covers less than twice the distance still to go (to
+    ``stop_distance``), the rate is multiplied by ``lr_boost`` and capped at ``lr_max``. Otherwise, and between
+    checks, it is returned unchanged."""
     w = config.boost_window
     if config.lr_boost <= 1 or lr >= config.lr_max or it < w or it % w != 0:
         return lr
     pace = (history[it - w] - history[it]) / w
     to_go = history[it] - config.stop_distance
-    if to_go <= 0 or pace * (config.max_iters - it) >= _BOOST_MARGIN * to_go:
+    if to_go <= 0 or pace * max(config.boost_horizon - it, w) >= _BOOST_MARGIN * to_go:
         return lr
     return min(lr * config.lr_boost, config.lr_max)
 

@@ -88,8 +88,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-structure", action="store_true", help="turn the structure adaption module off")
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
     p.add_argument("--max-iters", type=int, default=None, help="iteration limit (default 200)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate the drag step starts at (default 2e-3; it rises up to "
-                        "lr_max = 8e-3 when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="Adam learning rate the drag step starts at (default 2e-3; it rises up to lr_max = 8e-3 "
+                        "when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")
     p.add_argument("--keep-sphere", nargs=4, type=float, metavar=("X", "Y", "Z", "R"), default=None,
                    help="hold the shape inside this sphere fixed")
     p.add_argument("--keep-box", nargs=6, type=float, metavar=("X", "Y", "Z", "HX", "HY", "HZ"), default=None,

@@ -172,9 +172,12 @@ def _main(p, args, argv) -> int:
             was = ResultsStore.read(first).header.get("settings") or {}
         except EvalError as exc:
             raise _UsageError(str(exc)) from None
-        if was != settings.key():
-            diff = [f"{k} {was.get(k)!r} there, {settings.key().get(k)!r} here"
-                    for k in sorted(set(was) | set(settings.key())) if was.get(k) != settings.key().get(k)]
+        # the engine's defaults digest is not a flag (and the report runs no edit): merging checks it per folder
+        now = {k: v for k, v in settings.key().items() if k != "edit_defaults"}
+        was = {k: v for k, v in was.items() if k != "edit_defaults"}
+        if was != now:
+            diff = [f"{k} {was.get(k)!r} there, {now.get(k)!r} here"
+                    for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
             raise _UsageError(f"{first}: was run with other settings ({'; '.join(diff)}); give the run's flags")
     if args.merge_from:
         from .runner import merge_results

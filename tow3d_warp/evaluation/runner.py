@@ -107,6 +107,11 @@ class EvalSettings:
                 "lpips": self.lpips_weights is not None, "edit_defaults": edit_defaults_digest()}
 
 
+def _defaults_note(digest) -> str:
+    return (f"digest {digest}" if digest is not None
+            else "none recorded: written before the results recorded the defaults' digest")
+
+
 def edit_defaults_digest() -> str:
     """12 hex digits of the sha256 of the default EditConfig (its JSON, without the method switches)."""
     from ..edit import EditConfig
@@ -193,6 +198,11 @@ class ResultsStore:
             if was is not None and was != sha:
                 raise EvalError(f"{path}: its {cat} entries were computed with another {cat} model (sha256 "
                                 f"{was[:12]}, now {sha[:12]}); use another --out")
+        was_defaults = (old.get("settings") or {}).get("edit_defaults")
+        if was_defaults != new["settings"].get("edit_defaults"):
+            raise EvalError(f"{path}: its entries were computed with other EditConfig defaults ("
+                            f"{_defaults_note(was_defaults)}; this engine's are {new['settings'].get('edit_defaults')}"
+                            f"); use another --out")
         if old.get("settings") != new["settings"]:
             diff = [f"{k} {old['settings'].get(k)!r} there, {new['settings'].get(k)!r} here"
                     for k in sorted(set(old.get("settings") or {}) | set(new["settings"]))
@@ -652,6 +662,10 @@ def merge_results(out, sources) -> tuple[ResultsStore, int]:
             raise EvalError(f"{src.path}: was run on another suite (digest "
                             f"{str((b.get('suite') or {}).get('digest'))[:12]}) than {target_path} "
                             f"({str((a.get('suite') or {}).get('digest'))[:12]})")
+        da, db = (a.get("settings") or {}).get("edit_defaults"), (b.get("settings") or {}).get("edit_defaults")
+        if da != db:
+            raise EvalError(f"{src.path}: its entries were computed with other EditConfig defaults "
+                            f"({_defaults_note(db)}) than {target_path}'s ({_defaults_note(da)})")
         if a.get("settings") != b.get("settings"):
             diff = [k for k in sorted(set(a.get("settings") or {}) | set(b.get("settings") or {}))
                     if (a.get("settings") or {}).get(k) != (b.get("settings") or {}).get(k)]
