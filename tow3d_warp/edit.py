@@ -415,6 +415,15 @@ class IterationState:
     def max_distance(self) -> float:
         return float(self.distances.max()) if self.distances.numel() else 0.0
 
+    def scalars(self) -> dict:
+        """The per-iteration numbers a USD timeline records (``loss_<name>``, max_distance, iteration, time_s and,
+        from the first step on, drag_lr: the drag step's rate)."""
+        out = {f"loss_{k}": float(v) for k, v in self.losses.items()}
+        out.update(max_distance=self.max_distance, iteration=float(self.iteration), time_s=float(self.time_s))
+        if self.lr is not None:
+            out["drag_lr"] = float(self.lr)
+        return out
+
 
 # --------------------------------------------------------------------------------------------------------------
 # the session
@@ -837,7 +846,7 @@ class EditSession:
                 self._mesh_cache = mesh_now
                 self._mesh_banded = (mesh_now is not None and reason is None and band is not None
                                      and band.since_full > 0)
-                state = dataclasses.replace(self._state(drag.iterations, drag, losses, mesh_now, t0), lr=lr_used)
+                state = self._state(drag.iterations, drag, losses, mesh_now, t0, lr=lr_used)
             if reason is not None:
                 planes_next = None
                 yield dataclasses.replace(state, stop_reason=reason)
@@ -853,11 +862,11 @@ class EditSession:
             return "max_iters"
         return None
 
-    def _state(self, iteration, drag: _Drag, losses, mesh, t0) -> IterationState:
+    def _state(self, iteration, drag: _Drag, losses, mesh, t0, lr=None) -> IterationState:
         dist = (drag.handles - drag.targets).norm(dim=1)
         return IterationState(iteration, drag.handles.clone(), drag.targets.clone(), dist, dict(losses), mesh,
                               None if drag.structure is None else drag.structure.clone(),
-                              time.perf_counter() - t0)
+                              time.perf_counter() - t0, lr=lr)
 
     # ---------------------------------------------------------------------------------------------- pieces
 

@@ -333,14 +333,8 @@ def _postfix(state) -> str:
 
 def _write_state(writer, frame: int, state) -> None:
     m = state.mesh
-    scalars = {f"loss_{k}": float(v) for k, v in state.losses.items()}
-    scalars["max_distance"] = state.max_distance
-    scalars["iteration"] = float(state.iteration)
-    scalars["time_s"] = float(state.time_s)
-    if state.lr is not None:  # the drag step's rate (EditConfig.lr_boost)
-        scalars["drag_lr"] = float(state.lr)
     writer.write_frame(frame, m.verts, m.faces, ((m.rgb + 1) / 2).clamp(0, 1), handles=state.handles,
-                       targets=state.targets, structure=state.structure, scalars=scalars,
+                       targets=state.targets, structure=state.structure, scalars=state.scalars(),
                        arrays={"distances": state.distances})
 
 

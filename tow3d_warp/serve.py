@@ -908,12 +908,7 @@ class EditorServer:
         arrays = None
         handles = targets = None
         if state is not None:
-            scalars.update({f"loss_{k}": float(v) for k, v in state.losses.items()})
-            scalars["max_distance"] = float(state.max_distance)
-            scalars["iteration"] = float(state.iteration)
-            scalars["time_s"] = float(state.time_s)
-            if state.lr is not None:  # the drag step's rate (EditConfig.lr_boost)
-                scalars["drag_lr"] = float(state.lr)
+            scalars.update(state.scalars())
             arrays = {"distances": _np(state.distances, np.float64)}
             handles, targets = state.handles, state.targets
         else:
