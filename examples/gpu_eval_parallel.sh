@@ -9,18 +9,22 @@
 # JOBS splits the work by task instead: ';'-separated METHOD@TASKS (TASKS as `tow3d eval --tasks`, fnmatch patterns),
 # one process each, into /tmp/eval/${NAME}_<method>_<job number>, e.g.
 #   NAME=v3 JOBS='structure-only@car-t*;semantic-only@car-t*;semantic-only@table-g*' bash examples/gpu_eval_parallel.sh
+# A job may add its own eval arguments after a second '@' (after EVAL_ARGS), for an A/B in one call:
+#   NAME=ab JOBS='tow3d@chair-*@--set track_flow=0;tow3d@chair-*' bash examples/gpu_eval_parallel.sh
 set -uo pipefail
 name=${NAME:-v2}
 source "$(dirname "$0")/gpu_setup.sh"
-methods=() folders=() tasks=()
+methods=() folders=() tasks=() extra=()
 if [ -n "${JOBS:-}" ]; then
   IFS=';' read -r -a jobs <<< "$JOBS"
   for i in "${!jobs[@]}"; do
-    methods+=("${jobs[$i]%%@*}"); tasks+=("${jobs[$i]#*@}"); folders+=("${name}_${jobs[$i]%%@*}_$i")
+    job=${jobs[$i]} rest=${jobs[$i]#*@}
+    methods+=("${job%%@*}"); tasks+=("${rest%%@*}"); folders+=("${name}_${job%%@*}_$i")
+    if [ "$rest" != "${rest#*@}" ]; then extra+=("${rest#*@}"); else extra+=(""); fi
   done
 else
   IFS=, read -r -a methods <<< "${METHODS:-drag3d,structure-only,semantic-only,tow3d}"
-  for m in "${methods[@]}"; do tasks+=(""); folders+=("${name}_$m"); done
+  for m in "${methods[@]}"; do tasks+=(""); extra+=(""); folders+=("${name}_$m"); done
 fi
 pids=()
 for i in "${!methods[@]}"; do
@@ -32,10 +36,11 @@ for i in "${!methods[@]}"; do
   fi
   sel=()
   [ -n "${tasks[$i]}" ] && sel=(--tasks "${tasks[$i]}")
-  echo "$(date -u +%FT%TZ) start $m ${sel[*]} ${EVAL_ARGS:-}" >> "$work/calls.txt"
+  echo "$(date -u +%FT%TZ) start $m ${sel[*]} ${EVAL_ARGS:-} ${extra[$i]}" >> "$work/calls.txt"
+  # shellcheck disable=SC2086  # EVAL_ARGS and a job's own arguments are word lists
   timeout --signal=INT "${EVAL_SECONDS:-500}" python3 -m tow3d_warp.cli eval --suite default --methods "$m" \
     --split all --max-iters "${MAX_ITERS:-200}" --device cuda:0 --out "$work" --no-progress "${sel[@]}" ${EVAL_ARGS:-} \
-    > "$out/eval_log_$f.txt" 2>&1 &
+    ${extra[$i]} > "$out/eval_log_$f.txt" 2>&1 &
   pids+=($!)
 done
 for i in "${!pids[@]}"; do
@@ -47,6 +52,6 @@ for f in "${folders[@]}"; do
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(len(d['entries']), 'entries')" \
     "/tmp/eval/$f/results.json" 2>/dev/null
 done
-tar -C /tmp/eval -czf "/tmp/eval_$name.tgz" "${folders[@]}"
+tar -C /tmp/eval --exclude='*/latents' --exclude='*/report_figures' -czf "/tmp/eval_$name.tgz" "${folders[@]}"
 split -b 15M -d "/tmp/eval_$name.tgz" "$out/eval_$name.tgz.part"
 ls -la "$out"
