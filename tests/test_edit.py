@@ -178,8 +178,6 @@ def test_adaptive_rate_config_errors():
         EditConfig(lr_max=float("nan"))
     with pytest.raises(EditError, match=r"^EditConfig.boost_margin must be a positive number, got 0$"):
         EditConfig(boost_margin=0)
-    with pytest.raises(EditError, match=r"^EditConfig.track_flow must be a non-negative number, got -0.5$"):
-        EditConfig(track_flow=-0.5)
 
 
 # ----------------------------------------------------------------------------------------------- input checks
@@ -236,9 +234,7 @@ def test_tracking_is_identity_on_unchanged_shape(chair):
     with torch.no_grad():
         planes = s.generator.synthesize(s._ws_geo, None).geo
         tracked = s._track_handles(drag, s._ws_geo, planes, EditConfig())
-        carried = s._track_handles(drag, s._ws_geo, planes, EditConfig(track_flow=0.5))
     assert torch.equal(tracked, drag.handles0)
-    assert torch.equal(carried, drag.handles0)
 
 
 @pytest.mark.parametrize("method", ["drag3d", "tow3d"])
@@ -360,18 +356,6 @@ def test_surface_mesh_matches_full_mesh_and_gradients(chair):
     torch.testing.assert_close(w2.grad, wg.grad, atol=1e-4 * wg.grad.abs().max().item(), rtol=1e-3)
 
 
-def _newton_reference(g, ws_geo, planes_geo, p, level, config, lo, hi):
-    """``track_project`` Newton steps of one point onto the level set sdf = level, each at most surface_band."""
-    for _ in range(config.track_project):
-        x = p.clone().requires_grad_(True)
-        with torch.enable_grad():
-            val = g.sdf(ws_geo, x[None], planes_geo)[0, 0, 0]
-            (grad,) = torch.autograd.grad(val, x)
-        step = -(val.detach() - level) * grad / grad.dot(grad)
-        p = (p + step * min(1.0, config.surface_band / float(step.norm()))).clamp(lo, hi)
-    return p
-
-
 def _track_reference(session, drag, ws_geo, planes_geo, config):
     """The tracker written handle by handle, one lattice level at a time (the engine's is batched)."""
     g = session.generator
@@ -387,29 +371,20 @@ def _track_reference(session, drag, ws_geo, planes_geo, config):
         p = drag.handles[i]
         desc0 = torch.cat([g.sample_features(drag.planes0, (drag.handles0[i] + o).clamp(lo, hi)[None])[0, 0]
                            for o in patch])
-        carried = scale = None
-        if config.track_flow > 0:
-            p = carried = _newton_reference(g, ws_geo, planes_geo, p, drag.sdf0[i], config, lo, hi)
         for offs in levels:
             cand = (p[None] + offs.to(p)).clamp(lo, hi)
             desc = torch.cat([g.sample_features(planes_geo, (cand + o).clamp(lo, hi))[0] for o in patch], 1)
             score = (desc - desc0).abs().sum(-1)
             near = g.sdf(ws_geo, cand, planes_geo)[0, :, 0].abs() <= config.surface_band
-            considered = near if near.any() else torch.ones_like(near)
-            if carried is not None:
-                if scale is None:
-                    scale = torch.median(score[considered])
-                score = score + config.track_flow * scale * (cand - carried).norm(dim=1) / config.search_radius
-            score[~considered] = math.inf
+            if near.any():
+                score[~near] = math.inf
             p = cand[int(torch.argmin(score))]
-        if config.track_flow > 0:
-            p = _newton_reference(g, ws_geo, planes_geo, p, drag.sdf0[i], config, lo, hi)
         out.append(p)
     return torch.stack(out)
 
 
-@pytest.mark.parametrize("patch_radius,flow", [(0, 0.0), (1, 0.0), (0, 0.5)])
-def test_batched_tracking_matches_per_handle_reference(chair, patch_radius, flow):
+@pytest.mark.parametrize("patch_radius", [0, 1])
+def test_batched_tracking_matches_per_handle_reference(chair, patch_radius):
     s = EditSession(chair, seed=3)
     v = s.mesh.verts
     hs = torch.stack([v[v[:, 1].argmax()], v[v[:, 0].argmin()]])
@@ -419,16 +394,6 @@ def test_batched_tracking_matches_per_handle_reference(chair, patch_radius, flow
     ws[:, 4:] += 0.05 * torch.randn(ws[:, 4:].shape, generator=torch.Generator().manual_seed(1))  # a changed shape
     with torch.no_grad():
         planes = s.generator.synthesize(ws, None).geo
-        if flow:  # the handle is carried by the Newton steps before the match and projected after it
-            cfg = EditConfig(track_flow=flow)
-            got = s._track_handles(drag, ws, planes, cfg)
-            want = _track_reference(s, drag, ws, planes, cfg)
-            plain = s._track_handles(drag, ws, planes, cfg.replace(track_flow=0.0))
-    if flow:
-        assert torch.allclose(got, want, atol=1e-5), (got, want)
-        assert not torch.allclose(got, plain, atol=1e-4), (got, plain)  # the prior changes where the handles go
-        return
-    with torch.no_grad():
         cfg = EditConfig(track_project=0, track_patch_radius=patch_radius)
         got = s._track_handles(drag, ws, planes, cfg)
         want = _track_reference(s, drag, ws, planes, cfg)

@@ -153,8 +153,8 @@ class EditConfig:
         lr_boost, lr_max, boost_window, boost_horizon, boost_margin: the drag step's adaptive rate. Every
             ``boost_window`` iterations the run checks its pace: if the largest handle-target distance, falling as
             fast as it did over the last ``boost_window`` iterations, would not get within ``stop_distance`` of the
-            target ``boost_margin`` times over (2) by iteration ``boost_horizon`` of the run (at least one window ahead; not tied to ``max_iters``,
-            so a longer limit does not change the run), the drag step's rate is multiplied by ``lr_boost`` (at
+            target ``boost_margin`` times over (2) by iteration ``boost_horizon`` of the run (at least one window
+            ahead; not tied to ``max_iters``, so a longer limit does not change the run), the drag step's rate is multiplied by ``lr_boost`` (at
             most ``lr_max``; a cap below ``lr`` means no boost). Each ``run()`` call starts again at ``lr``. A
             drag that keeps its pace keeps the paper's rate; one that stalls (the shove holding it, or a slow part
             of the latent) speeds up. ``lr_boost`` = 1 keeps the rate fixed (docs/METHOD.md has the measurement).
@@ -174,13 +174,6 @@ class EditConfig:
         track_patch_radius, track_patch_spacing: the tracker's descriptor: 0 (the default) compares the point
             feature (DragGAN's); r > 0 compares the features of a (2r + 1)^3 lattice of that spacing around each
             candidate with those around the initial handle (docs/METHOD.md has the measurement behind the default).
-        track_flow: a prior that the tracked handle moves with the surface: before the feature match the handle
-            is first carried along the surface's normal motion (``track_project`` Newton steps onto the new
-            shape's level set through the initial handle), the search window is centred there, and each
-            candidate's score gains ``track_flow * S * |candidate - carried| / search_radius``, with S the median
-            score of the handle's coarse window (so the weight is relative to how much the features vary there).
-            Motion across the surface must then be paid for by a better feature match, which stops the handle
-            sliding along a part whose features are uniform (a roof, a bar). 0: off (DragGAN's tracker).
         snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
     Shove globally
         structure, semantic: the two modules (both off = the Drag3D baseline).
@@ -226,7 +219,6 @@ class EditConfig:
     track_project: int = 2
     track_patch_radius: int = 0
     track_patch_spacing: float = 0.0156
-    track_flow: float = 0.0
     snap_tolerance: float = 0.03
     structure: bool = True
     semantic: bool = True
@@ -263,12 +255,11 @@ class EditConfig:
                 raise EditError(f"EditConfig.{name} must be a {'non-negative' if allow_zero else 'positive'} "
                                 f"{kind}, got {v!r}")
 
-        for name in ("lr", "lr_max", "boost_margin", "shove_lr", "step_size", "patch_spacing", "search_radius", "search_step",
-                     "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
+        for name in ("lr", "lr_max", "boost_margin", "shove_lr", "step_size", "patch_spacing", "search_radius",
+                     "search_step", "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
                      "track_patch_spacing"):
             pos(name)
-        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "track_flow"):
+        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
@@ -1097,8 +1088,7 @@ class EditSession:
         surface. On CUDA with ``cuda_graphs`` it is replayed from a CUDA graph (``tow3d_warp.graphs``)."""
         g = self.generator
         key = ("track", config.search_radius, config.search_step, config.surface_band, config.track_project,
-               config.track_patch_radius, config.track_patch_spacing, config.track_flow, config.cuda_graphs,
-               g.sampler,
+               config.track_patch_radius, config.track_patch_spacing, config.cuda_graphs, g.sampler,
                g.tet_verts.data_ptr())  # the grid's bounds are read by the graph
         fn = self._steps.get(key)
         if fn is None:
@@ -1135,11 +1125,6 @@ class EditSession:
         n = p.shape[0]
         rows = torch.arange(n, device=p.device)
         P = poffs.shape[0]
-        carried = scale = None
-        if config.track_flow > 0:  # carry the handle along the surface's normal motion first
-            for _ in range(config.track_project):
-                p = self._project_to_level(ws_geo, planes_geo, p, sdf0, config.surface_band).clamp(lo, hi)
-            carried = p
         for offs in levels:
             K = offs.shape[0]
             cand = (p[:, None, :] + offs[None]).clamp(lo, hi)  # (n, K, 3)
@@ -1149,11 +1134,6 @@ class EditSession:
             sdf = g.sdf_from_features(ws_geo, feat[:, :, 0].reshape(1, n * K, -1))[0, :, 0].reshape(n, K)
             near = sdf.abs() <= config.surface_band
             near = near | ~near.any(1, keepdim=True)  # no candidate near the surface: all of them
-            if carried is not None:
-                if scale is None:  # the coarse window's median score among the candidates the match considers
-                    scale = torch.where(near, score, torch.full_like(score, math.nan)).nanmedian(1).values
-                score = score + (config.track_flow / config.search_radius) * scale[:, None] * (
-                    cand - carried[:, None, :]).norm(dim=-1)
             score = torch.where(near, score, torch.full_like(score, math.inf))
             best = score.argmin(1)
             p = cand[rows, best]
@@ -1184,8 +1164,8 @@ def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
     ``history[k]`` is the largest handle-target distance after iteration k of this run (k = 0: before the first
     step), so ``history[it]`` is the current one. On every ``boost_window``-th iteration, the pace over the
     window, (history[it - w] - history[it]) / w, is projected over the iterations left to the horizon
-    (``max(boost_horizon - it, w)``); if that covers less than ``boost_margin`` times the distance still to go (to
-    ``stop_distance``), the rate is multiplied by ``lr_boost`` and capped at ``lr_max``. Otherwise, and between
+    (``max(boost_horizon - it, w)``); if that covers less than ``boost_margin`` times the distance still to go
+    (to ``stop_distance``), the rate is multiplied by ``lr_boost`` and capped at ``lr_max``. Otherwise, and between
     checks, it is returned unchanged."""
     w = config.boost_window
     if config.lr_boost <= 1 or lr >= config.lr_max or it < w or it % w != 0:
