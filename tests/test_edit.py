@@ -235,6 +235,7 @@ def test_tracking_is_identity_on_unchanged_shape(chair):
         planes = s.generator.synthesize(s._ws_geo, None).geo
         tracked = s._track_handles(drag, s._ws_geo, planes, EditConfig())
     assert torch.equal(tracked, drag.handles0)
+    assert torch.equal(drag.off_surface, torch.zeros(1))
 
 
 @pytest.mark.parametrize("method", ["drag3d", "tow3d"])
@@ -398,8 +399,12 @@ def test_batched_tracking_matches_per_handle_reference(chair, patch_radius):
         got = s._track_handles(drag, ws, planes, cfg)
         want = _track_reference(s, drag, ws, planes, cfg)
         projected = s._track_handles(drag, ws, planes, cfg.replace(track_project=2))
+        gap = drag.off_surface.clone()
         level = lambda p: (s.generator.sdf(ws, p, planes)[0, :, 0] - drag.sdf0).abs()  # noqa: E731
         before, after = level(got), level(projected)
+    x = projected.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(s.generator.sdf(ws, x, planes)[0, :, 0].sum(), x)
+    torch.testing.assert_close(gap, after / grad.norm(dim=1), rtol=1e-4, atol=1e-9)  # the gap left to the surface
     assert not torch.equal(got, drag.handles0)  # the shape changed, so the handles moved
     assert torch.allclose(got, want, atol=1e-6), (got, want)
     if patch_radius:  # the patch descriptor is not the point feature under another name
@@ -409,6 +414,43 @@ def test_batched_tracking_matches_per_handle_reference(chair, patch_radius):
     # the Newton steps put the tracked handles back on the handle's level set (they started up to the band off it)
     assert (after < 1e-4).all() and (after < before).all(), (before, after)
     assert ((projected - got).norm(dim=1) <= 2 * EditConfig().surface_band + 1e-6).all()
+
+
+def test_tracker_gap_counts_against_reaching(chair):
+    """A Newton step cut short by the cap leaves the handle off the surface: the gap is reported (against the
+    step restated with autograd) and added to the state's distances, so a handle at its target but off the
+    surface does not stop the run as reached."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    drag, g = s._drag, s.generator
+    ws = s._ws_geo
+    with torch.no_grad():
+        planes = g.synthesize(ws, None).geo
+
+    def sdf_grad(x):
+        x = x.clone().requires_grad_(True)
+        with torch.enable_grad():
+            val = g.sdf(ws, x, planes)[0, :, 0]
+            (grad,) = torch.autograd.grad(val.sum(), x)
+        return val.detach(), grad
+
+    _, n = sdf_grad(h[None])
+    p = h[None] + 0.05 * n / n.norm()  # 0.05 off the surface along its gradient
+    val, grad = sdf_grad(p)
+    want = float((val - drag.sdf0).abs() / grad.norm()) - 0.01
+    moved, gap = s._project_to_level(ws, planes, p, drag.sdf0, 0.01)
+    assert want > 0.005  # the cap cut off a real part of the step
+    assert float((moved - p).norm()) == pytest.approx(0.01, rel=1e-5)
+    assert float(gap) == pytest.approx(want, rel=1e-4)
+    _, full = s._project_to_level(ws, planes, p, drag.sdf0, 1.0)
+    assert float(full) == 0.0
+    drag.handles = drag.targets.clone()
+    drag.off_surface = torch.tensor([0.004])
+    st = s._state(0, drag, {}, None, 0.0)
+    assert st.distances.tolist() == pytest.approx([0.004]) and s._reason(st.max_distance, EditConfig(), 1) is None
+    drag.off_surface = torch.zeros(1)
+    assert s._reason(s._state(0, drag, {}, None, 0.0).max_distance, EditConfig(), 1) == "reached"
 
 
 def test_graphed_synthesis_is_eager_on_cpu(chair):

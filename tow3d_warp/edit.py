@@ -391,7 +391,10 @@ class SnapResult:
 class IterationState:
     """The shape after one iteration (iteration 0 = before any step).
 
-    handles: (n, 3) tracked handle positions; targets: (n, 3); distances: (n,) |handle - target|;
+    handles: (n, 3) tracked handle positions; targets: (n, 3); distances: (n,) |handle - target| plus the tracked
+    handle's gap to the surface where the tracker could not put it on it (0 otherwise; a bound on how far the
+    nearest surface point is from the target, so a handle left floating where a thin part vanished cannot count as
+    reached);
     losses: {"motion", "keep", "structure", "semantic", "total"} as evaluated in this iteration (structure and
     semantic are measured on the shape before this iteration's shove step; 0 when the module is off);
     mesh: the current GeneratedMesh (detached; None for the intermediate states of ``run(meshes=False)``);
@@ -443,6 +446,7 @@ class _Drag:
     planes0: torch.Tensor
     handles: torch.Tensor  # current tracked handles
     sdf0: torch.Tensor  # (n,) SDF at the handles on the first shape (the level the tracker projects onto)
+    off_surface: torch.Tensor | None = None  # (n,) the tracked handles' remaining gap to that level set (None: 0)
     structure0: torch.Tensor | None = None
     structure: torch.Tensor | None = None
     graph: torch.Tensor | None = None
@@ -827,7 +831,7 @@ class EditSession:
                         drag.handles = self._track_handles(drag, new_ws, geo_now, config)
                     self._ws_geo = new_ws
                     drag.iterations += 1
-                dist_now = (drag.handles - drag.targets).norm(dim=1)
+                dist_now = _distances(drag)
                 max_now = float(dist_now.max()) if dist_now.numel() else 0.0
                 reason = self._reason(max_now, config, it)
                 lr_used = lr_now
@@ -864,7 +868,7 @@ class EditSession:
         return None
 
     def _state(self, iteration, drag: _Drag, losses, mesh, t0, lr=None) -> IterationState:
-        dist = (drag.handles - drag.targets).norm(dim=1)
+        dist = _distances(drag)
         return IterationState(iteration, drag.handles.clone(), drag.targets.clone(), dist, dict(losses), mesh,
                               None if drag.structure is None else drag.structure.clone(),
                               time.perf_counter() - t0, lr=lr)
@@ -1085,7 +1089,9 @@ class EditSession:
         each keeping the candidate nearest to the handle's initial feature (or, with ``track_patch_radius``, its
         feature patch) in L1 among those with |sdf| <=
         ``surface_band`` (all candidates when none is that near); then ``track_project`` Newton steps onto the
-        surface. On CUDA with ``cuda_graphs`` it is replayed from a CUDA graph (``tow3d_warp.graphs``)."""
+        surface. On CUDA with ``cuda_graphs`` it is replayed from a CUDA graph (``tow3d_warp.graphs``). Sets
+        ``drag.off_surface``: with ``track_project`` > 0, the Newton estimate |sdf - level| / |grad| (at most 1) of
+        the tracked point's remaining distance to the level set; 0 without the projection."""
         g = self.generator
         key = ("track", config.search_radius, config.search_step, config.surface_band, config.track_project,
                config.track_patch_radius, config.track_patch_spacing, config.cuda_graphs, g.sampler,
@@ -1117,7 +1123,9 @@ class EditSession:
                 drag.setup["track_feat0"] = g.sample_features(drag.planes0, pts)[0].reshape(
                     drag.handles0.shape[0], poffs.shape[0], -1)
             drag.setup["track_patch"] = pkey
-        return fn(drag.handles, ws_geo, planes_geo, drag.setup["track_feat0"], drag.sdf0)
+        out = fn(drag.handles, ws_geo, planes_geo, drag.setup["track_feat0"], drag.sdf0)  # (n, 4): point, gap
+        drag.off_surface = out[:, 3]
+        return out[:, :3]
 
     def _track_fn(self, handles, ws_geo, planes_geo, feat0, sdf0, levels, poffs, lo, hi, config) -> torch.Tensor:
         g = self.generator
@@ -1137,14 +1145,21 @@ class EditSession:
             score = torch.where(near, score, torch.full_like(score, math.inf))
             best = score.argmin(1)
             p = cand[rows, best]
-        for _ in range(config.track_project):
-            p = self._project_to_level(ws_geo, planes_geo, p, sdf0, config.surface_band).clamp(lo, hi)
-        return p
+        gap = torch.zeros_like(p[:, 0])
+        if config.track_project > 0:
+            for _ in range(config.track_project):
+                p = self._project_to_level(ws_geo, planes_geo, p, sdf0, config.surface_band)[0].clamp(lo, hi)
+            # what is left: the Newton estimate of the distance to the level set at the final point (large where
+            # the gradient vanishes, e.g. on the ridge of a thin part that no longer reaches the level)
+            gap = self._project_to_level(ws_geo, planes_geo, p, sdf0, 0.0)[1]
+        return torch.cat([p, gap[:, None]], 1)
 
     def _project_to_level(self, ws_geo: torch.Tensor, planes_geo: torch.Tensor, p: torch.Tensor,
-                          level: torch.Tensor, max_step: float) -> torch.Tensor:
+                          level: torch.Tensor, max_step: float) -> tuple[torch.Tensor, torch.Tensor]:
         """One Newton step of each point p_i toward the SDF level set sdf = level_i, ``p - (sdf(p) - level) grad /
-        |grad|^2``, no longer than ``max_step`` (points where the gradient vanishes stay). The level is the handle's
+        |grad|^2``, no longer than ``max_step`` (points where the gradient vanishes stay). Returns the points and
+        (n,) the part of the Newton step's length that the cap cut off (0 for a full step; up to 1 where the
+        gradient vanishes off the level set: no surface there, e.g. a thin part that disappeared). The level is the handle's
         SDF value on the drag's first shape: the mesh differs from the SDF's zero set by the grid deformation (about
         1e-3 here), and holding that offset keeps an unchanged shape's handle exactly where it is."""
         with torch.enable_grad():
@@ -1155,7 +1170,8 @@ class EditSession:
         step = -(sdf.detach() - level)[:, None] * grad / g2.clamp_min(1e-12)
         norm = step.norm(dim=1, keepdim=True)
         step = torch.where(g2 > 1e-12, step * (max_step / norm.clamp_min(1e-12)).clamp(max=1.0), torch.zeros_like(step))
-        return p + step
+        wanted = (sdf.detach() - level).abs() / g2[:, 0].sqrt().clamp_min(1e-6)
+        return p + step, (wanted - step.norm(dim=1)).clamp(0.0, 1.0)
 
 
 def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
@@ -1175,6 +1191,12 @@ def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
     if to_go <= 0 or pace * max(config.boost_horizon - it, w) >= config.boost_margin * to_go:
         return lr
     return min(lr * config.lr_boost, config.lr_max)
+
+
+def _distances(drag: _Drag) -> torch.Tensor:
+    """(n,) the distances a state reports: |tracked handle - target| plus the handle's gap to the surface."""
+    d = (drag.handles - drag.targets).norm(dim=1)
+    return d if drag.off_surface is None else d + drag.off_surface
 
 
 def _path_falloff(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float):
