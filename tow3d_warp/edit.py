@@ -154,10 +154,11 @@ class EditConfig:
             ``boost_window`` iterations the run checks its pace: if the largest handle-target distance, falling as
             fast as it did over the last ``boost_window`` iterations, would not get within ``stop_distance`` of the
             target ``boost_margin`` times over (2) by iteration ``boost_horizon`` of the run (at least one window
-            ahead; not tied to ``max_iters``, so a longer limit does not change the run), the drag step's rate is multiplied by ``lr_boost`` (at
-            most ``lr_max``; a cap below ``lr`` means no boost). Each ``run()`` call starts again at ``lr``. A
-            drag that keeps its pace keeps the paper's rate; one that stalls (the shove holding it, or a slow part
-            of the latent) speeds up. ``lr_boost`` = 1 keeps the rate fixed (docs/METHOD.md has the measurement).
+            ahead; not tied to ``max_iters``, so a longer limit does not change the run), the drag step's rate is
+            multiplied by ``lr_boost`` (at most ``lr_max``; a cap below ``lr`` means no boost). Each ``run()``
+            call starts again at ``lr``. A drag that keeps its pace keeps the paper's rate; one that stalls (the
+            shove holding it, or a slow part of the latent) speeds up. ``lr_boost`` = 1 keeps the rate fixed
+            (docs/METHOD.md has the measurement).
         shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
         rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
             freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
@@ -1145,13 +1146,12 @@ class EditSession:
             score = torch.where(near, score, torch.full_like(score, math.inf))
             best = score.argmin(1)
             p = cand[rows, best]
-        gap = torch.zeros_like(p[:, 0])
-        if config.track_project > 0:
-            for _ in range(config.track_project):
-                p = self._project_to_level(ws_geo, planes_geo, p, sdf0, config.surface_band)[0].clamp(lo, hi)
-            # what is left: the Newton estimate of the distance to the level set at the final point (large where
-            # the gradient vanishes, e.g. on the ridge of a thin part that no longer reaches the level)
-            gap = self._project_to_level(ws_geo, planes_geo, p, sdf0, 0.0)[1]
+        for _ in range(config.track_project):
+            p = self._project_to_level(ws_geo, planes_geo, p, sdf0, config.surface_band)[0].clamp(lo, hi)
+        # what is left: the Newton estimate of the distance to the level set at the final point (large where the
+        # gradient vanishes, e.g. on the ridge of a thin part that no longer reaches the level)
+        gap = (self._project_to_level(ws_geo, planes_geo, p, sdf0, 0.0)[1] if config.track_project > 0
+               else torch.zeros_like(p[:, 0]))
         return torch.cat([p, gap[:, None]], 1)
 
     def _project_to_level(self, ws_geo: torch.Tensor, planes_geo: torch.Tensor, p: torch.Tensor,
@@ -1159,8 +1159,9 @@ class EditSession:
         """One Newton step of each point p_i toward the SDF level set sdf = level_i, ``p - (sdf(p) - level) grad /
         |grad|^2``, no longer than ``max_step`` (points where the gradient vanishes stay). Returns the points and
         (n,) the part of the Newton step's length that the cap cut off (0 for a full step; up to 1 where the
-        gradient vanishes off the level set: no surface there, e.g. a thin part that disappeared). The level is the handle's
-        SDF value on the drag's first shape: the mesh differs from the SDF's zero set by the grid deformation (about
+        gradient vanishes off the level set: no surface there, e.g. a thin part that disappeared; with
+        ``max_step`` 0, the whole Newton estimate of the distance to the level set). The level is the handle's SDF
+        value on the drag's first shape: the mesh differs from the SDF's zero set by the grid deformation (about
         1e-3 here), and holding that offset keeps an unchanged shape's handle exactly where it is."""
         with torch.enable_grad():
             x = p.detach().clone().requires_grad_(True)
