@@ -10,7 +10,7 @@
 # one process each, into /tmp/eval/${NAME}_<method>_<job number>, e.g.
 #   NAME=v3 JOBS='structure-only@car-t*;semantic-only@car-t*;semantic-only@table-g*' bash examples/gpu_eval_parallel.sh
 # A job may add its own eval arguments after a second '@' (after EVAL_ARGS), for an A/B in one call:
-#   NAME=ab JOBS='tow3d@chair-*@--set track_flow=0;tow3d@chair-*' bash examples/gpu_eval_parallel.sh
+#   NAME=ab JOBS='tow3d@chair-*@--set search_radius=0.05;tow3d@chair-*' bash examples/gpu_eval_parallel.sh
 set -uo pipefail
 name=${NAME:-v2}
 source "$(dirname "$0")/gpu_setup.sh"

@@ -171,7 +171,9 @@ class EditConfig:
         surface_band: tracking candidates must have |sdf| <= this (on or near the current surface).
         track_project: Newton steps that move the tracked handle back onto the surface after the feature match
             (onto the SDF level set through the initial handle; each at most ``surface_band`` long), so that the
-            tracked handle is a surface point, not one up to ``surface_band`` off it (0: off).
+            tracked handle is a surface point, not one up to ``surface_band`` off it; the gap they leave (the Newton
+            estimate at the final point) is added to the handle's reported distance, so a handle on no surface
+            cannot count as reached (0: off, and no gap is added).
         track_patch_radius, track_patch_spacing: the tracker's descriptor: 0 (the default) compares the point
             feature (DragGAN's); r > 0 compares the features of a (2r + 1)^3 lattice of that spacing around each
             candidate with those around the initial handle (docs/METHOD.md has the measurement behind the default).
