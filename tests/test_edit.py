@@ -586,3 +586,92 @@ def test_structure_free_radius_weights(chair):
         kept = int((w == 1).nonzero()[0])
         drag.pf0[kept] += 1.0
         assert float(s._structure_loss(drag, planes, cfg)) > base + 1e-3
+
+
+# ------------------------------------------------------------------------------------------------------ settling
+
+SETTLE = dict(max_iters=40, lr=8e-3, lr_boost=1.0, **FAST)  # a fixed fast drag that reaches 0.01 in ~25 iterations
+
+
+def _settle_run(chair, **cfg):
+    s = EditSession(chair, seed=3)
+    h, _ = _top_handle(s)
+    s.set_drag(h[None], (h + torch.tensor([0.0, 0.01, 0.0]))[None])
+    return s, _run(s, config_for_method("structure-only", **SETTLE, **cfg))
+
+
+@pytest.fixture(scope="module")
+def unsettled(chair):
+    return _settle_run(chair)
+
+
+def test_settle_follows_the_reached_drag_and_holds_it(chair, unsettled):
+    """After the drag reaches its target the settle iterations run shove + hold only: the states up to the reach
+    are those of the run without settling, the first settle iteration's hold loss is the restated
+    n * mean |F(t + q) - F_0(h0 + q)| on the reached latent, and the run ends reached."""
+    s0, plain = unsettled
+    assert plain[-1].stop_reason == "reached" and 5 < plain[-1].iteration < 40
+    s, states = _settle_run(chair, settle_iters=3)
+    n0 = len(plain)
+    for a, b in zip(plain[:-1], states[:n0 - 1]):
+        assert torch.equal(a.distances, b.distances) and not b.settling
+    reach = states[n0 - 1]
+    assert torch.equal(reach.distances, plain[-1].distances) and reach.stop_reason is None and not reach.settling
+    settled = states[n0:]
+    assert [st.iteration for st in settled] == [plain[-1].iteration + k for k in (1, 2, 3)]
+    assert all(st.settling for st in settled) and [st.stop_reason for st in settled] == [None, None, "reached"]
+    assert settled[-1].max_distance <= EditConfig().stop_distance and settled[-1].mesh is not None
+    assert all(st.lr == pytest.approx(8e-3) for st in settled)
+    # the hold term of the first settle iteration, restated on the reached latent
+    g, drag = s0.generator, s0._drag
+    patch = lattice_offsets(2, 0.004)
+    with torch.no_grad():
+        f0 = g.sample_features(drag.planes0, (drag.handles0[:, None] + patch[None]).reshape(-1, 3))[0]
+        ft = g.sample_features(g.synthesize(s0._ws_geo, None).geo,
+                               (drag.targets[:, None] + patch[None]).reshape(-1, 3))[0]
+    assert settled[0].losses["motion"] == pytest.approx(float((ft - f0).abs().mean()), rel=1e-5)
+    assert not torch.equal(s._ws_geo, s0._ws_geo)  # the settle steps moved the latent
+
+
+def test_settle_ends_at_the_last_reached_shape(chair, unsettled):
+    """A settle step that loses the target (here the tracker made to lose it on the last settle step) is not where
+    the run ends: it ends reached, with the latent, handles and mesh of the last iteration that had the target;
+    a lost target in an earlier settle step makes the next one start with a drag step."""
+    s0, plain = unsettled
+    n_reach = plain[-1].iteration
+    s = EditSession(chair, seed=3)
+    h, _ = _top_handle(s)
+    s.set_drag(h[None], (h + torch.tensor([0.0, 0.01, 0.0]))[None])
+    track, drag_steps, kept = s._track_handles, [], {}
+    lose = {n_reach + 1, n_reach + 3}  # the first and the last of three settle steps
+
+    def tracker(drag, ws_geo, planes_geo, config):
+        out = track(drag, ws_geo, planes_geo, config)
+        if drag.iterations + 1 == n_reach + 2:
+            kept["ws"] = ws_geo.clone()
+        return out + torch.tensor([0.0, 0.0, 0.01]) if drag.iterations + 1 in lose else out
+
+    drag_step = s._drag_step
+    s._drag_step = lambda drag, *a: (drag_steps.append(drag.iterations + 1), drag_step(drag, *a))[1]
+    s._track_handles = tracker
+    states = _run(s, config_for_method("structure-only", **SETTLE, settle_iters=3))
+    assert drag_steps == list(range(1, n_reach + 1)) + [n_reach + 2]  # a drag step regains the target
+    assert [st.settling for st in states[-4:]] == [False, True, True, True]
+    assert [st.max_distance > 1e-3 for st in states[-4:-1]] == [False, True, False]
+    last = states[-1]
+    assert last.iteration == n_reach + 3 and last.stop_reason == "reached"
+    assert torch.equal(s._ws_geo, kept["ws"])  # the run ends at the shape of settle iteration 2
+    assert torch.equal(last.distances, states[-2].distances) and torch.equal(last.handles, states[-2].handles)
+    assert torch.equal(s.mesh.verts, last.mesh.verts) and last.max_distance <= 1e-3
+
+
+def test_settle_needs_a_shove_and_valid_settings(chair):
+    s = EditSession(chair, seed=3)
+    h, _ = _top_handle(s)
+    s.set_drag(h[None], (h + torch.tensor([0.0, 0.01, 0.0]))[None])
+    states = _run(s, config_for_method("drag3d", max_iters=40, lr=8e-3, lr_boost=1.0, settle_iters=5))
+    assert states[-1].stop_reason == "reached" and not any(st.settling for st in states)  # no shove, no settling
+    with pytest.raises(EditError, match=r"^EditConfig.settle_iters must be a non-negative integer, got -1$"):
+        EditConfig(settle_iters=-1)
+    with pytest.raises(EditError, match=r"^EditConfig.w_hold must be a non-negative number, got nan$"):
+        EditConfig(w_hold=float("nan"))
