@@ -4,7 +4,9 @@
 # examples/gpu_eval.sh (../shared/gpu/prepare-warp.sh parts in .gpu/N plus the wheels in .gpu/wheels). Each
 # method runs or resumes into /tmp/eval/${NAME}_<method> for at most $EVAL_SECONDS (a later call on the same warm
 # machine, or one that carries reports/${NAME}_<method>, picks up where it stopped); all folders are packed into
-# $OUT/eval_$NAME.tgz.partNN. Merge them with `tow3d eval --merge-from DIR ... --out reports/NAME --report-only`.
+# $OUT/eval_$NAME.tgz.partNN, with each process's log as eval_log.txt in its folder (a run brings back at most 8
+# files), and any folders of /tmp/eval named in EXTRA_FOLDERS (e.g. CUDA test logs). Merge them with
+# `tow3d eval --merge-from DIR ... --out reports/NAME --report-only`.
 #   NAME=v2 METHODS=drag3d,structure-only,semantic-only,tow3d EVAL_SECONDS=540 bash examples/gpu_eval_parallel.sh
 # JOBS splits the work by task instead: ';'-separated METHOD@TASKS (TASKS as `tow3d eval --tasks`, fnmatch patterns),
 # one process each, into /tmp/eval/${NAME}_<method>_<job number>, e.g.
@@ -40,7 +42,7 @@ for i in "${!methods[@]}"; do
   # shellcheck disable=SC2086  # EVAL_ARGS and a job's own arguments are word lists
   timeout --signal=INT "${EVAL_SECONDS:-500}" python3 -m tow3d_warp.cli eval --suite default --methods "$m" \
     --split all --max-iters "${MAX_ITERS:-200}" --device cuda:0 --out "$work" --no-progress "${sel[@]}" ${EVAL_ARGS:-} \
-    ${extra[$i]} > "$out/eval_log_$f.txt" 2>&1 &
+    ${extra[$i]} > "$work/eval_log.txt" 2>&1 &
   pids+=($!)
 done
 for i in "${!pids[@]}"; do
@@ -48,10 +50,12 @@ for i in "${!pids[@]}"; do
   echo "$(date -u +%FT%TZ) exit $?" >> "/tmp/eval/${folders[$i]}/calls.txt"
 done
 for f in "${folders[@]}"; do
-  echo "== $f"; grep -v Warning "$out/eval_log_$f.txt" | tail -n 6
+  echo "== $f"; grep -v Warning "/tmp/eval/$f/eval_log.txt" | tail -n 6
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(len(d['entries']), 'entries')" \
     "/tmp/eval/$f/results.json" 2>/dev/null
 done
-tar -C /tmp/eval --exclude='*/latents' --exclude='*/report_figures' -czf "/tmp/eval_$name.tgz" "${folders[@]}"
+# shellcheck disable=SC2086  # EXTRA_FOLDERS is a word list
+tar -C /tmp/eval --exclude='*/latents' --exclude='*/report_figures' -czf "/tmp/eval_$name.tgz" "${folders[@]}" \
+  ${EXTRA_FOLDERS:-}
 split -b 15M -d "/tmp/eval_$name.tgz" "$out/eval_$name.tgz.part"
 ls -la "$out"
