@@ -162,15 +162,8 @@ class EditConfig:
         shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
         rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
             freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
-        max_iters: iteration limit of one run (the drag's; ``settle_iters`` may follow it).
+        max_iters: iteration limit of one run.
         stop_distance: the run stops once every tracked handle is this close to its target (paper: 1e-3).
-        settle_iters, w_hold: after the drag reaches its targets, up to ``settle_iters`` more iterations of the
-            shove alone (variants with a shove; not the paper's: it stops at the target), with a hold term
-            ``w_hold * n * mean |F(t_i + q) - F_0(h0_i + q)|_1`` keeping each handle's original feature patch at
-            its target, so the rest of the shape can relax back towards the original. After a settle step that
-            leaves a handle farther than ``stop_distance`` from its target, the next one starts with a drag step;
-            the run ends at the last settle iteration with every handle within ``stop_distance`` (an ending state
-            without them is replaced by that one's shape), so a run that reached stays reached (0: off).
     Drag locally
         step_size: length of the motion-supervision step d_i (shortened to the remaining distance).
         patch_radius, patch_spacing: the (2 r1 + 1)^3 lattice around each handle (r1, spacing).
@@ -220,8 +213,6 @@ class EditConfig:
     rows: tuple = (4, None)
     max_iters: int = 200
     stop_distance: float = 1e-3
-    settle_iters: int = 0
-    w_hold: float = 1.0
     step_size: float = 0.01
     patch_radius: int = 2
     patch_spacing: float = 0.004
@@ -271,11 +262,10 @@ class EditConfig:
                      "search_step", "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
                      "track_patch_spacing"):
             pos(name)
-        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "w_hold"):
+        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
-                     "mesh_band", "track_project", "track_patch_radius", "settle_iters"):
+                     "mesh_band", "track_project", "track_patch_radius"):
             pos(name, integer=True, allow_zero=True)
         for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window",
                      "boost_horizon"):
@@ -414,9 +404,7 @@ class IterationState:
     structure: (m, 3) tracked structure points or None;
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
     lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for the first state a
-    ``run()`` call yields, the shape it starts from; in a settle iteration, the rate the drag ended at);
-    settling: True for the iterations after the drag reached its targets (``EditConfig.settle_iters``: shove and
-    hold only, their ``losses["motion"]`` is the hold term).
+    ``run()`` call yields, the shape it starts from).
     """
 
     iteration: int
@@ -429,7 +417,6 @@ class IterationState:
     time_s: float
     stop_reason: str | None = None
     lr: float | None = None
-    settling: bool = False
 
     @property
     def max_distance(self) -> float:
@@ -761,29 +748,45 @@ class EditSession:
         if band is not None:
             band.reset()
         planes_next = None  # tri-planes of the current latent with gradients, from the end of the last iteration
-        settle = None  # while settling (EditConfig.settle_iters): iterations left, the hold's reference, the kept state
         it = 0
         while True:
             with skip_value_checks():  # the loop checks its own outcome (finite losses and latent)
                 it += 1
                 losses = dict(zero)
-                pending = {}
-                # ---- step 1: drag locally (motion supervision + keep region); while settling, only to regain a
-                # target the last settle step lost
-                if settle is None or not settle["at_target"]:
-                    if planes_next is None:
-                        with self._phase("planes"):
-                            planes_next = synth(ws_geo_now(), None)
-                    self._drag_step(drag, config, planes_next.geo, patch, opt, pending)
-                    planes_next = None
+                # ---- step 1: drag locally (motion supervision + keep region)
+                if planes_next is None:
+                    with self._phase("planes"):
+                        planes_geo = synth(ws_geo_now(), None).geo
+                else:
+                    planes_geo = planes_next.geo
+                planes_next = None
+                remaining = drag.targets - drag.handles
+                dist = remaining.norm(dim=1, keepdim=True)
+                d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
+                with self._phase("motion"):
+                    q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
+                    qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
+                    f_q = g.sample_features(planes_geo, q)[0].detach()
+                    f_qd = g.sample_features(planes_geo, qd)[0]
+                    loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
+                    loss = config.w_motion * loss_motion
+                    pending = {"motion": loss_motion.detach()}  # read back once, at the end of the iteration
+                    if drag.keep_points is not None:
+                        loss_keep = self._keep_loss(drag, planes_geo)
+                        loss = loss + config.w_keep * loss_keep
+                        pending["keep"] = loss_keep.detach()
+                with self._phase("backward"):
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                with self._phase("optimiser"):
+                    opt.step()
+                del planes_geo, loss
 
                 # ---- step 2: shove globally
                 if opt_shove is not None:
                     ws_geo = ws_geo_now()
                     with self._phase("planes"):
-                        # while settling, no drag step changed the latent: the last iteration's planes serve
-                        planes = synth(ws_geo, self._ws_tex) if planes_next is None else planes_next
-                    planes_next = None
+                        planes = synth(ws_geo, self._ws_tex)
                     with self._phase("mesh"):
                         mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
                     shove = ws_geo.new_zeros(())
@@ -800,12 +803,6 @@ class EditSession:
                         pending["semantic"] = l_sem.detach()
                     if drag.keep_points is not None:
                         shove = shove + config.w_keep * self._keep_loss(drag, planes.geo)
-                    if settle is not None:  # hold each handle's original feature patch at its target
-                        with self._phase("motion"):
-                            f_t = g.sample_features(planes.geo, settle["points"])[0]
-                            l_hold = (f_t - settle["feat0"]).abs().mean() * drag.handles.shape[0]
-                        shove = shove + config.w_hold * l_hold
-                        pending["motion"] = l_hold.detach()
                     opt_shove.zero_grad(set_to_none=True)
                     if shove.requires_grad:
                         with self._phase("backward"):
@@ -819,8 +816,7 @@ class EditSession:
                 values = torch.stack([pending[k].double() for k in names]
                                      + [torch.isfinite(param).all().double()]).tolist()
                 losses.update(zip(names, values[:-1]))
-                w_first = config.w_motion if settle is None else config.w_hold
-                losses["total"] = (w_first * losses["motion"] + config.w_keep * losses["keep"]
+                losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
                                    + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
                 if not all(math.isfinite(v) for v in losses.values()) or values[-1] != 1.0:
                     raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
@@ -840,38 +836,17 @@ class EditSession:
                     drag.iterations += 1
                 dist_now = _distances(drag)
                 max_now = float(dist_now.max()) if dist_now.numel() else 0.0
-                settling, undone = settle is not None, False
-                if not settling:
-                    reason = self._reason(max_now, config, it)
-                    if reason == "reached" and config.settle_iters > 0 and opt_shove is not None:
-                        with torch.no_grad():
-                            pts0 = (drag.handles0[:, None, :] + patch[None]).reshape(-1, 3)
-                            settle = {"left": config.settle_iters, "points": (drag.targets[:, None, :]
-                                                                             + patch[None]).reshape(-1, 3),
-                                      "feat0": g.sample_features(drag.planes0, pts0)[0].detach()}
-                        reason = None
-                else:
-                    settle["left"] -= 1
-                    if settle["left"] == 0 or self._stop:
-                        reason = "reached"
-                if settle is not None:
-                    settle["at_target"] = max_now <= config.stop_distance
-                    if settle["at_target"]:  # the state the run ends at if a later settle step loses a target
-                        settle["kept"] = (new_ws, drag.handles, drag.off_surface, drag.structure)
-                    elif reason is not None:  # the last settle step lost a target: the run ends where it had them
-                        new_ws, drag.handles, drag.off_surface, drag.structure = settle["kept"]
-                        self._ws_geo = new_ws
-                        undone = True
+                reason = self._reason(max_now, config, it)
                 lr_used = lr_now
                 distance_history.append(max_now)
-                if reason is None and settle is None:
+                if reason is None:
                     lr_now = boosted_lr(lr_now, distance_history, it, config)
                     if lr_now != lr_used:
                         for group in opt.param_groups:
                             group["lr"] = lr_now
                 mesh_now = None
                 with torch.no_grad(), self._phase("mesh"):
-                    if meshes and not undone:
+                    if meshes:
                         mesh_now = self._extract(new_ws, TriPlanes(geo_now, planes_next.tex.detach()), grad=False,
                                                  band=band)
                     if reason is not None and (mesh_now is None or (band is not None and band.since_full > 0)):
@@ -879,36 +854,12 @@ class EditSession:
                 self._mesh_cache = mesh_now
                 self._mesh_banded = (mesh_now is not None and reason is None and band is not None
                                      and band.since_full > 0)
-                state = self._state(drag.iterations, drag, losses, mesh_now, t0, lr=lr_used, settling=settling)
+                state = self._state(drag.iterations, drag, losses, mesh_now, t0, lr=lr_used)
             if reason is not None:
                 planes_next = None
                 yield dataclasses.replace(state, stop_reason=reason)
                 return
             yield state
-
-    def _drag_step(self, drag: _Drag, config: EditConfig, planes_geo: torch.Tensor, patch: torch.Tensor, opt,
-                   pending: dict) -> None:
-        """Step 1 of an iteration: motion supervision (and the keep region), one step of the drag's Adam."""
-        remaining = drag.targets - drag.handles
-        dist = remaining.norm(dim=1, keepdim=True)
-        d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
-        with self._phase("motion"):
-            q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
-            qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
-            f_q = self.generator.sample_features(planes_geo, q)[0].detach()
-            f_qd = self.generator.sample_features(planes_geo, qd)[0]
-            loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
-            loss = config.w_motion * loss_motion
-            pending["motion"] = loss_motion.detach()  # read back once, at the end of the iteration
-            if drag.keep_points is not None:
-                loss_keep = self._keep_loss(drag, planes_geo)
-                loss = loss + config.w_keep * loss_keep
-                pending["keep"] = loss_keep.detach()
-        with self._phase("backward"):
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-        with self._phase("optimiser"):
-            opt.step()
 
     def _reason(self, max_distance: float, config: EditConfig, it: int) -> str | None:
         if max_distance <= config.stop_distance:
@@ -919,11 +870,11 @@ class EditSession:
             return "max_iters"
         return None
 
-    def _state(self, iteration, drag: _Drag, losses, mesh, t0, lr=None, settling=False) -> IterationState:
+    def _state(self, iteration, drag: _Drag, losses, mesh, t0, lr=None) -> IterationState:
         dist = _distances(drag)
         return IterationState(iteration, drag.handles.clone(), drag.targets.clone(), dist, dict(losses), mesh,
                               None if drag.structure is None else drag.structure.clone(),
-                              time.perf_counter() - t0, lr=lr, settling=settling)
+                              time.perf_counter() - t0, lr=lr)
 
     # ---------------------------------------------------------------------------------------------- pieces
 

@@ -19,8 +19,7 @@ Per entry, beside results.json:
 * ``previews/<task>__<method>.png`` a 3/4 view with the final tracked handles (blue) and targets (red), and
   ``<task>__original.png`` with the initial handles: the tiles of the qualitative figure.
 
-An entry holds: status ("ok" or "failed" with the error), iterations (settle_iterations of them after the drag
-reached, ``EditConfig.settle_iters``), stop_reason, reached (every tracked handle
+An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
 within ``stop_distance``, the engine's stop rule), initial/final handle-target distances, the distance from each
 target to the edited surface (independent of the tracker), wall time of the edit (the engine's loop, model and
 encoder loading excluded) and of the metrics, the image metrics (per view and mean), the mesh metrics against
@@ -409,7 +408,6 @@ class _Runner:
             session = EditSession(ctx.model, seed=int(task.task["seed"]), truncation_psi=task.task.get("psi"),
                                   encoder=enc)
         first = last = None
-        settled = 0
         t0 = time.perf_counter()
         try:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
@@ -417,7 +415,6 @@ class _Runner:
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
-                settled += state.settling
                 if bar is not None:
                     bar.set_postfix_str(f"it {state.iteration}/{cfg.max_iters} dist {state.max_distance:.4f}",
                                         refresh=False)
@@ -440,7 +437,7 @@ class _Runner:
                      initial_distances=first.distances.tolist(), final_distances=last.distances.tolist(),
                      final_max_distance=last.max_distance, wall_time_s=wall,
                      time_per_iteration_s=wall / max(1, last.iteration), final_losses=dict(last.losses),
-                     final_lr=last.lr, settle_iterations=settled)
+                     final_lr=last.lr)
         if mesh.faces.shape[0]:
             _, d_surf, _ = closest_points_on_mesh(last.targets, mesh.verts, mesh.faces)
             entry["target_surface_distances"] = d_surf.tolist()
