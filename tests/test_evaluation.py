@@ -289,7 +289,8 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         assert e["mesh"]["hausdorff"] == pytest.approx(max(dab.max(), dba.max()), rel=1e-6)
     report = (out / "report.md").read_text()
     for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
-                    "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |"):
+                    "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |",
+                    "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached (all 1 tasks) |"):
         assert heading in report
     figs = out / "report_figures"
     for name in ("qualitative_tune.png", "bars_tune_psnr.png", "bars_tune_fd_effnet.png", "bars_tune_hausdorff.png",
@@ -473,3 +474,110 @@ def test_success_table_keeps_devices_apart():
     store.entries.pop("a/tow3d")
     row = rep.success_table("tune")[2]
     assert "| 2.0 | 0.20 |" in row
+
+
+# --------------------------------------------------------------------------------------------------------------
+# paired statistics of the report
+
+
+def test_student_t_and_sign_test_match_scipy():
+    import scipy.stats as ss
+
+    from tow3d_warp.evaluation.stats import binomial_two_sided, student_t_cdf, student_t_ppf
+
+    for df in (1.0, 2.0, 3.7, 7.0, 30.0, 250.0):
+        for t in (-6.0, -1.3, 0.0, 0.4, 2.2, 9.0):
+            assert student_t_cdf(t, df) == pytest.approx(ss.t.cdf(t, df), abs=1e-11)
+        for q in (0.001, 0.025, 0.3, 0.5, 0.9, 0.975):
+            assert student_t_ppf(q, df) == pytest.approx(ss.t.ppf(q, df), rel=1e-8, abs=1e-10)
+    for k, n in ((0, 1), (0, 5), (3, 10), (5, 10), (7, 9), (12, 30), (30, 30)):
+        assert binomial_two_sided(k, n) == pytest.approx(ss.binomtest(k, n, 0.5).pvalue, abs=1e-12)
+    assert binomial_two_sided(0, 0) == 1.0
+    with pytest.raises(ValueError, match=r"^student_t_ppf: q must be in \(0, 1\), got 1.0$"):
+        student_t_ppf(1.0, 3.0)
+    with pytest.raises(ValueError, match=r"^student_t_cdf: df must be > 0, got 0.0$"):
+        student_t_cdf(1.0, 0.0)
+
+
+def test_paired_difference_against_scipy_and_strata():
+    import scipy.stats as ss
+
+    from tow3d_warp.evaluation.stats import paired_difference
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(20, 1, 9)
+    b = a + rng.normal(0.3, 0.8, 9)
+    b[4] = a[4]  # a tie
+    r = paired_difference({"chair": list(b - a)}, higher_is_better=True)
+    ref = ss.ttest_rel(b, a)
+    ci = ref.confidence_interval(0.95)
+    assert r["mean"] == pytest.approx(float(np.mean(b - a)), abs=1e-12)
+    assert (r["lo"], r["hi"]) == pytest.approx((ci.low, ci.high), abs=1e-9)
+    assert r["p_t"] == pytest.approx(ref.pvalue, abs=1e-9) and r["df"] == pytest.approx(8.0)
+    wins = int(((b - a) > 0).sum())
+    assert (r["better"], r["worse"], r["ties"]) == (wins, 8 - wins, 1)
+    assert r["p_sign"] == pytest.approx(ss.binomtest(wins, 8, 0.5).pvalue, abs=1e-12)
+    # lower is better: the counts swap, the interval does not
+    r2 = paired_difference({"chair": list(b - a)}, higher_is_better=False)
+    assert (r2["better"], r2["worse"], r2["lo"]) == (r["worse"], r["better"], r["lo"])
+    # strata: the mean of the category means, se^2 = sum s_c^2 / n_c / C^2, Welch-Satterthwaite df
+    d = {"chair": [0.5, 1.5, 0.7, 1.1], "car": [-0.2, 0.1, 0.4], "table": [2.0, -1.0, 0.3, 0.9, 1.2]}
+    r = paired_difference(d, higher_is_better=True)
+    w = [np.var(v, ddof=1) / len(v) for v in d.values()]
+    assert r["mean"] == pytest.approx(np.mean([np.mean(v) for v in d.values()]), abs=1e-12)
+    assert r["se"] == pytest.approx(math.sqrt(sum(w)) / 3, rel=1e-12)
+    df = sum(w) ** 2 / sum(wc ** 2 / (len(v) - 1) for wc, v in zip(w, d.values()))
+    assert r["df"] == pytest.approx(df, rel=1e-12)
+    assert r["hi"] - r["mean"] == pytest.approx(ss.t.ppf(0.975, df) * r["se"], rel=1e-8)
+    # shifting one category moves the mean by shift / C and leaves the spread alone
+    r3 = paired_difference({**d, "car": [v + 0.9 for v in d["car"]]}, higher_is_better=True)
+    assert r3["mean"] - r["mean"] == pytest.approx(0.3) and r3["se"] == pytest.approx(r["se"])
+    # a category of one task: counts and the sign test only
+    r4 = paired_difference({**d, "car": [0.2]}, higher_is_better=True)
+    assert r4["lo"] is None and r4["p_t"] is None and r4["n"] == 10 and r4["better"] == 9
+    assert paired_difference({"chair": []}, higher_is_better=True) is None
+
+
+def test_report_paired_table_and_reached_pairs():
+    """The report's paired differences are those of its own tables (same tasks, same averages), and the reached
+    row counts the discordant tasks."""
+    import scipy.stats as ss
+    from types import SimpleNamespace
+
+    from tow3d_warp.evaluation.report import _Report
+
+    rng = np.random.default_rng(5)
+    entries = {}
+    for cat in ("chair", "car"):
+        for i in range(4):
+            task = f"{cat}-t{i}"
+            for method, shift in (("drag3d", 0.0), ("tow3d", 0.6)):
+                entries[f"{task}/{method}"] = {
+                    "task": task, "method": method, "split": "tune", "kind": "drag", "category": cat,
+                    "status": "ok", "reached": (i % 2 == 0) if method == "drag3d" else (i != 3),
+                    "image": {"psnr": 18 + i + shift + float(rng.normal(0, 0.5)), "ssim": 0.8,
+                              "effnet_perceptual": 0.2},
+                    "mesh": {"hausdorff": 0.1, "chamfer_l1": 0.01}}
+    entries["chair-t0/tow3d"].update(status="failed", reached=False)  # not paired: out of the metric's tables
+    settings = SimpleNamespace(out=".", fid_weights=None)
+    rep = _Report(SimpleNamespace(entries=entries), settings, None, None, None)
+    r = rep.differences("tune", "psnr")
+    vals, ns = rep.table_values("tune", ["drag3d", "tow3d"], "psnr")
+    assert ns == {"chair": 3, "car": 4} and r["n"] == 7
+    assert r["mean"] == pytest.approx(vals[("average", "tow3d")] - vals[("average", "drag3d")], abs=1e-12)
+    car = [entries[f"car-t{i}/tow3d"]["image"]["psnr"] - entries[f"car-t{i}/drag3d"]["image"]["psnr"] for i in range(4)]
+    only_car = _Report(SimpleNamespace(entries={k: e for k, e in entries.items() if e["category"] == "car"}),
+                       settings, None, None, None).differences("tune", "psnr")
+    ci = ss.ttest_1samp(car, 0.0).confidence_interval(0.95)
+    assert (only_car["lo"], only_car["hi"]) == pytest.approx((ci.low, ci.high), abs=1e-9)
+    assert rep.differences("tune", "fd_effnet") is None  # set-level: no per-task difference
+    # reached, over every task with both entries (a failed edit did not reach): Drag3D reached t0 and t2, ToW3D
+    # t0-t2 except the failed chair-t0, so ToW3D alone reached chair-t1 and car-t1, Drag3D alone chair-t0
+    rp = rep.reached_pairs("tune")
+    only_b, only_a = 2, 1
+    assert rp == {"n": 8, "only_a": only_a, "only_b": only_b, "p": ss.binomtest(only_b, only_a + only_b).pvalue}
+    table = rep.paired_table("tune")
+    assert table[2].startswith(f"| PSNR ↑ | {r['mean']:+.3f} | [{r['lo']:+.3f}, {r['hi']:+.3f}] |")
+    assert table[-1] == (f"| reached (all 8 tasks) | ToW3D only {only_b}, Drag3D only {only_a} | | | | McNemar "
+                         f"exact {rp['p']:.3f} | |")
+    assert rep.paired_table("heldout") == []

@@ -23,6 +23,7 @@ import torch
 
 from .figures import METHOD_LABELS, bar_chart, image_grid
 from .runner import METHOD_ORDER, EvalSettings, ResultsStore, _file_stem, _now, _to_uint8
+from .stats import binomial_two_sided, paired_difference
 
 __all__ = ["GOALS", "REFERENCE_SEED0", "write_report"]
 
@@ -381,6 +382,70 @@ class _Report:
                     out["true"] += bool(e["ground_truth"]["closer_to_intended_true"])
         return out
 
+    # ------------------------------------------------------------------ paired statistics
+
+    def differences(self, split, metric, a="drag3d", b="tow3d") -> dict | None:
+        """``stats.paired_difference`` of method b - method a on the paired drag tasks of ``split`` (a per-task
+        metric; the Frechet distances are set-level and have no per-task difference)."""
+        if metric not in _ENTRY_METRICS:
+            return None
+        diffs = {}
+        for cat in self.cats(split):
+            ts = self.paired(split, cat, [a, b], metric)
+            if ts:
+                diffs[cat] = [_ENTRY_METRICS[metric](self.entry(t, b)) - _ENTRY_METRICS[metric](self.entry(t, a))
+                              for t in ts]
+        return paired_difference(diffs, higher_is_better=METRICS[metric][1])
+
+    def reached_pairs(self, split, a="drag3d", b="tow3d") -> dict:
+        """Tasks (all kinds) of ``split`` with both methods' entries: how many only b / only a reached, and
+        McNemar's exact p-value on those discordant pairs."""
+        only_a = only_b = n = 0
+        for e in self.entries.values():
+            if e["split"] != split or e["method"] != b:
+                continue
+            ea = self.entry(e["task"], a)
+            if ea is None:
+                continue
+            n += 1
+            ra, rb = bool(ea.get("reached")), bool(e.get("reached"))
+            only_a += ra and not rb
+            only_b += rb and not ra
+        return {"n": n, "only_a": only_a, "only_b": only_b, "p": binomial_two_sided(only_b, only_a + only_b)}
+
+    @staticmethod
+    def resolved(r, hib) -> str:
+        if r is None or r["lo"] is None:
+            return "n/a"
+        if (r["lo"] > 0) if hib else (r["hi"] < 0):
+            return "ToW3D better"
+        if (r["hi"] < 0) if hib else (r["lo"] > 0):
+            return "Drag3D better"
+        return "not resolved"
+
+    def paired_table(self, split) -> list[str]:
+        if not {"drag3d", "tow3d"} <= set(self.methods):
+            return []
+        head = ["Metric", "ToW3D − Drag3D", "95% CI", "t-test p", "tasks ToW3D better / worse / tied",
+                "sign-test p", "95% CI says"]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for k in self.image_metrics() + self.mesh_metrics():
+            r = self.differences(split, k)
+            if r is None:
+                continue
+            lab, hib, dec = METRICS[k]
+            ci = "n/a" if r["lo"] is None else f"[{r['lo']:+.{dec + 1}f}, {r['hi']:+.{dec + 1}f}]"
+            p_t = "n/a" if r["p_t"] is None else f"{r['p_t']:.3f}"
+            lines.append(f"| {lab} {'↑' if hib else '↓'} | {r['mean']:+.{dec + 1}f} | {ci} | {p_t} | "
+                         f"{r['better']} / {r['worse']} / {r['ties']} | {r['p_sign']:.3f} | "
+                         f"{self.resolved(r, hib)} |")
+        rp = self.reached_pairs(split)
+        if rp["n"] == 0:
+            return []
+        lines.append(f"| reached (all {rp['n']} tasks) | ToW3D only {rp['only_b']}, Drag3D only {rp['only_a']} | | | "
+                     f"| McNemar exact {rp['p']:.3f} | |")
+        return lines
+
     # ------------------------------------------------------------------ verdict
 
     def verdict(self, split) -> list[str]:
@@ -411,6 +476,11 @@ class _Report:
             rel = f", {100 * diff / abs(a):+.0f}%" if a else ""
             txt = (f"- **{lab}**: ToW3D {'better' if ok else 'NOT better'} on average ({_f(b, dec)} vs Drag3D "
                    f"{_f(a, dec)}, {diff:+.{dec}f}{rel})")
+            r = self.differences(split, k)
+            if r is not None and r["lo"] is not None:
+                verdict = self.resolved(r, hib)
+                txt += (f"; paired 95% CI [{r['lo']:+.{dec + 1}f}, {r['hi']:+.{dec + 1}f}]: "
+                        + ("resolved" if verdict != "not resolved" else "**not resolved**"))
             if wins:
                 txt += f"; better in {', '.join(wins)}"
             if losses:
@@ -597,6 +667,17 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
                    "of the drag; its procedural mesh). 'closer' = nearer to the intended than to the original."),
                   ""]
             L += gt + [""]
+        pt = rep.paired_table(split)
+        if pt:
+            L += [f"### Paired differences, ToW3D − Drag3D ({title.lower()})", "",
+                  ("Per drag task, ToW3D's value minus Drag3D's; the mean is the difference of the averages above "
+                   "(the mean over categories of the per-category mean differences). The 95% confidence interval "
+                   "and the t-test take the categories as strata (Student's t, Welch-Satterthwaite degrees of "
+                   "freedom; `tow3d_warp/evaluation/stats.py`); the sign test counts tasks without assuming a "
+                   "distribution. They measure the spread over these tasks only, not the differences between "
+                   "devices or repeated runs. With a handful of tasks per category an unresolved difference is "
+                   "not evidence of no difference."), ""]
+            L += pt + [""]
         L += [f"### Verdict ({title.lower()})", ""] + rep.verdict(split) + [""]
         L += [f"### Figures ({title.lower()})", ""] + rep.figures(split, fig_dir, rel)
     failed = [e for e in es if e["status"] != "ok"]
