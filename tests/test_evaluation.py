@@ -290,7 +290,7 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     report = (out / "report.md").read_text()
     for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
                     "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |",
-                    "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached (all 1 tasks) |"):
+                    "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached | all, 1 |"):
         assert heading in report
     figs = out / "report_figures"
     for name in ("qualitative_tune.png", "bars_tune_psnr.png", "bars_tune_fd_effnet.png", "bars_tune_hausdorff.png",
@@ -576,8 +576,16 @@ def test_report_paired_table_and_reached_pairs():
     rp = rep.reached_pairs("tune")
     only_b, only_a = 2, 1
     assert rp == {"n": 8, "only_a": only_a, "only_b": only_b, "p": ss.binomtest(only_b, only_a + only_b).pvalue}
+    # on the tasks both reached: t2 of both categories and car-t0
+    rb = rep.differences("tune", "psnr", both_reached=True)
+    both = [(c, i) for c, i in (("chair", 2), ("car", 0), ("car", 2))]
+    d = {c: [entries[f"{c}-t{i}/tow3d"]["image"]["psnr"] - entries[f"{c}-t{i}/drag3d"]["image"]["psnr"]
+             for cc, i in both if cc == c] for c in ("chair", "car")}
+    assert rb["n"] == 3 and rb["mean"] == pytest.approx((d["chair"][0] + np.mean(d["car"])) / 2, abs=1e-12)
+    assert rb["lo"] is None  # one task in the chair stratum
     table = rep.paired_table("tune")
-    assert table[2].startswith(f"| PSNR ↑ | {r['mean']:+.3f} | [{r['lo']:+.3f}, {r['hi']:+.3f}] |")
-    assert table[-1] == (f"| reached (all 8 tasks) | ToW3D only {only_b}, Drag3D only {only_a} | | | | McNemar "
+    assert table[2].startswith(f"| PSNR ↑ | all, 7 | {r['mean']:+.3f} | [{r['lo']:+.3f}, {r['hi']:+.3f}] |")
+    assert any(row.startswith(f"| PSNR ↑ | both reached, 3 | {rb['mean']:+.3f} | n/a |") for row in table)
+    assert table[-1] == (f"| reached | all, 8 | ToW3D only {only_b}, Drag3D only {only_a} | | | | McNemar "
                          f"exact {rp['p']:.3f} | |")
     assert rep.paired_table("heldout") == []

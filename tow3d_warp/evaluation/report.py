@@ -384,14 +384,17 @@ class _Report:
 
     # ------------------------------------------------------------------ paired statistics
 
-    def differences(self, split, metric, a="drag3d", b="tow3d") -> dict | None:
+    def differences(self, split, metric, a="drag3d", b="tow3d", both_reached=False) -> dict | None:
         """``stats.paired_difference`` of method b - method a on the paired drag tasks of ``split`` (a per-task
-        metric; the Frechet distances are set-level and have no per-task difference)."""
+        metric; the Frechet distances are set-level and have no per-task difference); with ``both_reached``, only
+        on the tasks that both methods finished (an unfinished edit changes less of the shape)."""
         if metric not in _ENTRY_METRICS:
             return None
         diffs = {}
         for cat in self.cats(split):
             ts = self.paired(split, cat, [a, b], metric)
+            if both_reached:
+                ts = [t for t in ts if self.entry(t, a).get("reached") and self.entry(t, b).get("reached")]
             if ts:
                 diffs[cat] = [_ENTRY_METRICS[metric](self.entry(t, b)) - _ENTRY_METRICS[metric](self.entry(t, a))
                               for t in ts]
@@ -426,23 +429,24 @@ class _Report:
     def paired_table(self, split) -> list[str]:
         if not {"drag3d", "tow3d"} <= set(self.methods):
             return []
-        head = ["Metric", "ToW3D − Drag3D", "95% CI", "t-test p", "tasks ToW3D better / worse / tied",
+        head = ["Metric", "tasks", "ToW3D − Drag3D", "95% CI", "t-test p", "tasks ToW3D better / worse / tied",
                 "sign-test p", "95% CI says"]
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for k in self.image_metrics() + self.mesh_metrics():
-            r = self.differences(split, k)
-            if r is None:
-                continue
-            lab, hib, dec = METRICS[k]
-            ci = "n/a" if r["lo"] is None else f"[{r['lo']:+.{dec + 1}f}, {r['hi']:+.{dec + 1}f}]"
-            p_t = "n/a" if r["p_t"] is None else f"{r['p_t']:.3f}"
-            lines.append(f"| {lab} {'↑' if hib else '↓'} | {r['mean']:+.{dec + 1}f} | {ci} | {p_t} | "
-                         f"{r['better']} / {r['worse']} / {r['ties']} | {r['p_sign']:.3f} | "
-                         f"{self.resolved(r, hib)} |")
+        for both in (False, True):
+            for k in self.image_metrics() + self.mesh_metrics():
+                r = self.differences(split, k, both_reached=both)
+                if r is None:
+                    continue
+                lab, hib, dec = METRICS[k]
+                ci = "n/a" if r["lo"] is None else f"[{r['lo']:+.{dec + 1}f}, {r['hi']:+.{dec + 1}f}]"
+                p_t = "n/a" if r["p_t"] is None else f"{r['p_t']:.3f}"
+                lines.append(f"| {lab} {'↑' if hib else '↓'} | {'both reached' if both else 'all'}, {r['n']} | "
+                             f"{r['mean']:+.{dec + 1}f} | {ci} | {p_t} | {r['better']} / {r['worse']} / {r['ties']} "
+                             f"| {r['p_sign']:.3f} | {self.resolved(r, hib)} |")
         rp = self.reached_pairs(split)
         if rp["n"] == 0:
             return []
-        lines.append(f"| reached (all {rp['n']} tasks) | ToW3D only {rp['only_b']}, Drag3D only {rp['only_a']} | | | "
+        lines.append(f"| reached | all, {rp['n']} | ToW3D only {rp['only_b']}, Drag3D only {rp['only_a']} | | | "
                      f"| McNemar exact {rp['p']:.3f} | |")
         return lines
 
@@ -676,7 +680,9 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
                    "freedom; `tow3d_warp/evaluation/stats.py`); the sign test counts tasks without assuming a "
                    "distribution. They measure the spread over these tasks only, not the differences between "
                    "devices or repeated runs. With a handful of tasks per category an unresolved difference is "
-                   "not evidence of no difference."), ""]
+                   "not evidence of no difference. 'both reached': only the drag tasks that both methods "
+                   "finished, since an unfinished edit changes less of the shape; the reached row counts all "
+                   "tasks."), ""]
             L += pt + [""]
         L += [f"### Verdict ({title.lower()})", ""] + rep.verdict(split) + [""]
         L += [f"### Figures ({title.lower()})", ""] + rep.figures(split, fig_dir, rel)
