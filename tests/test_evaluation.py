@@ -294,7 +294,7 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         assert heading in report
     figs = out / "report_figures"
     for name in ("qualitative_tune.png", "bars_tune_psnr.png", "bars_tune_fd_effnet.png", "bars_tune_hausdorff.png",
-                 "bars_tune_reached.png"):
+                 "bars_tune_reached.png", "paired_tune.png"):
         assert (figs / name).stat().st_size > 1000 and f"report_figures/{name}" in report
     # the report alone, from results.json, to another place
     assert eval_main(_args(out, "--report-only", "--report", str(tmp_path / "docs" / "RESULTS.md"))) == 0
@@ -589,3 +589,27 @@ def test_report_paired_table_and_reached_pairs():
     assert table[-1] == (f"| reached | all, 8 | ToW3D only {only_b}, Drag3D only {only_a} | | | | McNemar "
                          f"exact {rp['p']:.3f} | |")
     assert rep.paired_table("heldout") == []
+
+
+def test_difference_plot_puts_better_tasks_right_of_the_line(tmp_path):
+    from PIL import Image
+
+    from tow3d_warp.evaluation.figures import CATEGORY_COLORS, difference_plot
+
+    rows = [("PSNR", {"chair": [0.5, 1.0, 2.0], "car": [0.2]}, 0.9, 0.1, 1.7),
+            ("HD", {"chair": [-3.0, -1.0], "table": [-2.0]}, -2.0, None, None)]
+    path = difference_plot(tmp_path / "d.png", "paired", rows, note="n")
+    img = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    dark = (img.sum(-1) < 3 * 80)
+    zero_x = int(np.argmax(dark[75:, :].sum(0)))  # the zero line: the longest dark column below the title
+    half = img.shape[0] // 2  # row 0 above, row 1 below
+
+    def count(rgb, sl):
+        return int((np.abs(img[sl] - np.array(rgb)).sum(-1) == 0).sum())
+
+    bottom = np.s_[half:, :]
+    chair = CATEGORY_COLORS["chair"]
+    assert count(chair, np.s_[70:half, zero_x + 2:]) > 20 and count(chair, np.s_[70:half, 190:zero_x - 1]) == 0
+    assert count(chair, np.s_[half:, 190:zero_x - 1]) > 20 and count(chair, np.s_[half:, zero_x + 2:]) == 0
+    assert count(CATEGORY_COLORS["car"], np.s_[70:half, zero_x + 2:]) > 0 and count(CATEGORY_COLORS["car"], bottom) == 0
+    assert count(CATEGORY_COLORS["table"], bottom) > 0

@@ -1,5 +1,6 @@
 """PNG figures of the evaluation report, drawn with Pillow (already a dependency; no plotting library):
-grouped bar charts (:func:`bar_chart`) and labelled image grids (:func:`image_grid`, the qualitative figure).
+grouped bar charts (:func:`bar_chart`), labelled image grids (:func:`image_grid`, the qualitative figure) and
+per-task paired differences with their confidence intervals (:func:`difference_plot`).
 """
 
 from __future__ import annotations
@@ -9,12 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["METHOD_COLORS", "METHOD_LABELS", "bar_chart", "image_grid"]
+__all__ = ["CATEGORY_COLORS", "METHOD_COLORS", "METHOD_LABELS", "bar_chart", "difference_plot", "image_grid"]
 
 METHOD_LABELS = {"drag3d": "Drag3D (a)", "structure-only": "+SA (b)", "semantic-only": "+SP (c)", "tow3d": "ToW3D"}
 METHOD_COLORS = {"drag3d": (120, 132, 150), "structure-only": (110, 170, 120), "semantic-only": (200, 170, 80),
                  "tow3d": (225, 110, 40)}
 _FALLBACK = [(90, 120, 200), (170, 90, 160), (80, 160, 170), (160, 80, 60)]
+CATEGORY_COLORS = {"chair": (60, 110, 200), "car": (200, 60, 60), "table": (40, 150, 80)}
 
 
 def _font(size: int):
@@ -114,6 +116,63 @@ def bar_chart(path, title: str, groups: list[str], series: list[str], values: di
             d.text((bx + bar_w / 2 - tw / 2, ya - th - 4), label, fill=(30, 30, 30), font=f_tiny)
         tw, _ = _text_size(d, g, f_small)
         d.text((gx + (n_s * bar_w) / 2 - tw / 2, y0 + 8), g, fill=(30, 30, 30), font=f_small)
+    return _save(img, path)
+
+
+def difference_plot(path, title: str, rows: list[tuple], *, note: str = "") -> Path:
+    """Paired differences, one row per metric: ``rows`` of ``(label, {category: [d, ...]}, mean, lo, hi)`` with
+    every value already oriented so that positive means "better" (``lo``/``hi`` None: no interval). Each row has
+    its own horizontal scale, symmetric about the zero line (drawn at the same x in every row); a dot per task
+    (coloured by :data:`CATEGORY_COLORS`), the mean as a black diamond and the interval as a black bar. Writes a
+    PNG and returns its path."""
+    from PIL import Image, ImageDraw
+
+    label_w, plot_w, right, top, row_h, bottom = 190, 420, 70, 70, 44, 30
+    width, height = label_w + plot_w + right, top + row_h * max(1, len(rows)) + bottom
+    img = Image.new("RGB", (width, height), (255, 255, 255))
+    d = ImageDraw.Draw(img)
+    f_title, f_small, f_tiny = _font(16), _font(12), _font(10)
+    d.text((8, 8), title, fill=(20, 20, 20), font=f_title)
+    if note:
+        d.text((8, 30), note, fill=(90, 90, 90), font=f_tiny)
+    cats = [c for c in CATEGORY_COLORS if any(c in r[1] for r in rows)]
+    cats += sorted({c for r in rows for c in r[1]} - set(cats))
+    x = label_w
+    for i, c in enumerate(cats):
+        col = CATEGORY_COLORS.get(c, _FALLBACK[i % len(_FALLBACK)])
+        d.ellipse([x, 50, x + 9, 59], fill=col)
+        d.text((x + 13, 47), c, fill=(40, 40, 40), font=f_small)
+        x += 13 + _text_size(d, c, f_small)[0] + 14
+    x0 = label_w + plot_w / 2
+    d.line([x0, top - 6, x0, top + row_h * len(rows)], fill=(60, 60, 60))
+    d.text((label_w, top + row_h * len(rows) + 8), "<- Drag3D better", fill=(90, 90, 90), font=f_tiny)
+    tw, _ = _text_size(d, "ToW3D better ->", f_tiny)
+    d.text((label_w + plot_w - tw, top + row_h * len(rows) + 8), "ToW3D better ->", fill=(90, 90, 90), font=f_tiny)
+    for ri, (label, by_cat, mean, lo, hi) in enumerate(rows):
+        yc = top + ri * row_h + row_h / 2
+        d.line([label_w, yc + row_h / 2, label_w + plot_w, yc + row_h / 2], fill=(235, 235, 235))
+        d.text((8, yc - 7), label, fill=(30, 30, 30), font=f_small)
+        vals = [v for vs in by_cat.values() for v in vs if v is not None and math.isfinite(v)]
+        vals += [v for v in (mean, lo, hi) if v is not None and math.isfinite(v)]
+        span = max([abs(v) for v in vals] + [1e-12]) * 1.1
+        xpix = lambda v, span=span: x0 + v / span * (plot_w / 2 - 6)  # noqa: E731
+        for ci, c in enumerate(cats):
+            col = CATEGORY_COLORS.get(c, _FALLBACK[ci % len(_FALLBACK)])
+            for k, v in enumerate(by_cat.get(c, [])):
+                if v is None or not math.isfinite(v):
+                    continue
+                yy = yc - 10 + 4 * ci + (k % 2)  # categories on their own line, so the dots do not hide each other
+                d.ellipse([xpix(v) - 3, yy - 3, xpix(v) + 3, yy + 3], fill=col)
+        if lo is not None and hi is not None:
+            d.line([xpix(lo), yc + 8, xpix(hi), yc + 8], fill=(0, 0, 0), width=2)
+            for v in (lo, hi):
+                d.line([xpix(v), yc + 4, xpix(v), yc + 12], fill=(0, 0, 0), width=2)
+        if mean is not None and math.isfinite(mean):
+            xm = xpix(mean)
+            d.polygon([(xm, yc + 3), (xm + 5, yc + 8), (xm, yc + 13), (xm - 5, yc + 8)], fill=(0, 0, 0))
+            d.text((label_w + plot_w + 6, yc - 6), _fmt(mean), fill=(30, 30, 30), font=f_tiny)
+        tw, _ = _text_size(d, _fmt(span), f_tiny)
+        d.text((label_w + plot_w - tw, yc - row_h / 2 + 2), f"±{_fmt(span)}", fill=(150, 150, 150), font=f_tiny)
     return _save(img, path)
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from .figures import METHOD_LABELS, bar_chart, image_grid
+from .figures import METHOD_LABELS, bar_chart, difference_plot, image_grid
 from .runner import METHOD_ORDER, EvalSettings, ResultsStore, _file_stem, _now, _to_uint8
 from .stats import binomial_two_sided, paired_difference
 
@@ -388,6 +388,11 @@ class _Report:
         """``stats.paired_difference`` of method b - method a on the paired drag tasks of ``split`` (a per-task
         metric; the Frechet distances are set-level and have no per-task difference); with ``both_reached``, only
         on the tasks that both methods finished (an unfinished edit changes less of the shape)."""
+        diffs = self.task_differences(split, metric, a, b, both_reached)
+        return None if diffs is None else paired_difference(diffs, higher_is_better=METRICS[metric][1])
+
+    def task_differences(self, split, metric, a="drag3d", b="tow3d", both_reached=False) -> dict | None:
+        """{category: [b - a per paired drag task]} (None for a set-level metric)."""
         if metric not in _ENTRY_METRICS:
             return None
         diffs = {}
@@ -398,7 +403,26 @@ class _Report:
             if ts:
                 diffs[cat] = [_ENTRY_METRICS[metric](self.entry(t, b)) - _ENTRY_METRICS[metric](self.entry(t, a))
                               for t in ts]
-        return paired_difference(diffs, higher_is_better=METRICS[metric][1])
+        return diffs
+
+    def paired_figure(self, split, fig_dir: Path, rel: str) -> list[str]:
+        rows = []
+        for k in self.image_metrics() + self.mesh_metrics():
+            diffs = self.task_differences(split, k)
+            r = self.differences(split, k)
+            if not diffs or r is None:
+                continue
+            lab, hib, _ = METRICS[k]
+            sign = 1.0 if hib else -1.0
+            lo, hi = (None, None) if r["lo"] is None else sorted((sign * r["lo"], sign * r["hi"]))
+            rows.append((f"{lab} ({'ToW3D - Drag3D' if hib else 'Drag3D - ToW3D'})",
+                         {c: [sign * v for v in vs] for c, vs in diffs.items()}, sign * r["mean"], lo, hi))
+        if not rows:
+            return []
+        name = f"paired_{split}.png"
+        difference_plot(fig_dir / name, f"Paired differences per drag task, {SPLIT_TITLES[split]}", rows,
+                        note="right of the line: ToW3D better; diamond: mean of the category means; bar: 95% CI")
+        return [f"![paired differences, {split}]({rel}/{name})", ""]
 
     def reached_pairs(self, split, a="drag3d", b="tow3d") -> dict:
         """Tasks (all kinds) of ``split`` with both methods' entries: how many only b / only a reached, and
@@ -683,7 +707,7 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
                    "not evidence of no difference. 'both reached': only the drag tasks that both methods "
                    "finished, since an unfinished edit changes less of the shape; the reached row counts all "
                    "tasks."), ""]
-            L += pt + [""]
+            L += pt + [""] + rep.paired_figure(split, fig_dir, rel)
         L += [f"### Verdict ({title.lower()})", ""] + rep.verdict(split) + [""]
         L += [f"### Figures ({title.lower()})", ""] + rep.figures(split, fig_dir, rel)
     failed = [e for e in es if e["status"] != "ok"]
