@@ -290,7 +290,7 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     report = (out / "report.md").read_text()
     for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
                     "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |",
-                    "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached | all, 1 |"):
+                    "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached | all tasks, 1 |"):
         assert heading in report
     figs = out / "report_figures"
     for name in ("qualitative_tune.png", "bars_tune_psnr.png", "bars_tune_fd_effnet.png", "bars_tune_hausdorff.png",
@@ -493,6 +493,14 @@ def test_student_t_and_sign_test_match_scipy():
     for k, n in ((0, 1), (0, 5), (3, 10), (5, 10), (7, 9), (12, 30), (30, 30)):
         assert binomial_two_sided(k, n) == pytest.approx(ss.binomtest(k, n, 0.5).pvalue, abs=1e-12)
     assert binomial_two_sided(0, 0) == 1.0
+    # far tails, heavy tails and the normal limit
+    for q, df in ((1e-20, 5.0), (1e-15, 1.0), (1 - 1e-12, 3.0), (0.975, 0.1)):
+        assert student_t_ppf(q, df) == pytest.approx(ss.t.ppf(q, df), rel=1e-9)
+    for t, df in ((-40.0, 3.0), (2.0, 1e6), (2.0, 1e9), (2.0, math.inf)):
+        assert student_t_cdf(t, df) == pytest.approx(ss.t.cdf(t, df), rel=1e-8)
+    assert binomial_two_sided(600, 2000) == pytest.approx(ss.binomtest(600, 2000, 0.5).pvalue, rel=1e-9)
+    with pytest.raises(ValueError, match=r"^binomial_two_sided: need 0 <= k <= n, got k=4, n=3$"):
+        binomial_two_sided(4, 3)
     with pytest.raises(ValueError, match=r"^student_t_ppf: q must be in \(0, 1\), got 1.0$"):
         student_t_ppf(1.0, 3.0)
     with pytest.raises(ValueError, match=r"^student_t_cdf: df must be > 0, got 0.0$"):
@@ -529,6 +537,15 @@ def test_paired_difference_against_scipy_and_strata():
     df = sum(w) ** 2 / sum(wc ** 2 / (len(v) - 1) for wc, v in zip(w, d.values()))
     assert r["df"] == pytest.approx(df, rel=1e-12)
     assert r["hi"] - r["mean"] == pytest.approx(ss.t.ppf(0.975, df) * r["se"], rel=1e-8)
+    # two strata against scipy's Welch test of d1 against -d2: same df and p, the interval halved
+    d1, d2 = d["chair"], d["table"]
+    r2c = paired_difference({"chair": d1, "table": d2}, higher_is_better=True)
+    welch = ss.ttest_ind(d1, [-v for v in d2], equal_var=False)
+    wci = welch.confidence_interval(0.95)
+    assert r2c["df"] == pytest.approx(welch.df, rel=1e-10) and r2c["p_t"] == pytest.approx(welch.pvalue, rel=1e-8)
+    assert (r2c["lo"], r2c["hi"]) == pytest.approx((wci.low / 2, wci.high / 2), abs=1e-9)
+    with pytest.raises(ValueError, match=r"^paired_difference: non-finite differences in car$"):
+        paired_difference({**d, "car": [0.1, math.nan]}, higher_is_better=True)
     # shifting one category moves the mean by shift / C and leaves the spread alone
     r3 = paired_difference({**d, "car": [v + 0.9 for v in d["car"]]}, higher_is_better=True)
     assert r3["mean"] - r["mean"] == pytest.approx(0.3) and r3["se"] == pytest.approx(r["se"])
@@ -538,12 +555,14 @@ def test_paired_difference_against_scipy_and_strata():
     assert paired_difference({"chair": []}, higher_is_better=True) is None
 
 
-def test_report_paired_table_and_reached_pairs():
-    """The report's paired differences are those of its own tables (same tasks, same averages), and the reached
-    row counts the discordant tasks."""
+def test_report_paired_table_and_reached_pairs(monkeypatch, tmp_path):
+    """The report's paired differences are those of its own tables (same tasks, same averages), with the shapes
+    as units when the suite says which tasks share a shape, lower-is-better metrics oriented, and the reached row
+    counting the discordant tasks."""
     import scipy.stats as ss
     from types import SimpleNamespace
 
+    from tow3d_warp.evaluation import report as report_mod
     from tow3d_warp.evaluation.report import _Report
 
     rng = np.random.default_rng(5)
@@ -554,23 +573,33 @@ def test_report_paired_table_and_reached_pairs():
             for method, shift in (("drag3d", 0.0), ("tow3d", 0.6)):
                 entries[f"{task}/{method}"] = {
                     "task": task, "method": method, "split": "tune", "kind": "drag", "category": cat,
+                    "size": "small", "final_max_distance": 0.001, "target_surface_distances": [0.001],
+                    "iterations": 10, "wall_time_s": 1.0, "time_per_iteration_s": 0.1, "device": "cpu",
                     "status": "ok", "reached": (i % 2 == 0) if method == "drag3d" else (i != 3),
                     "image": {"psnr": 18 + i + shift + float(rng.normal(0, 0.5)), "ssim": 0.8,
                               "effnet_perceptual": 0.2},
-                    "mesh": {"hausdorff": 0.1, "chamfer_l1": 0.01}}
+                    # ToW3D's Hausdorff lower on every task (x100: 10 + i against 10 + i + 2..3)
+                    "mesh": {"hausdorff": (10 + i + (0.0 if method == "tow3d" else 2 + rng.uniform())) / 100,
+                             "chamfer_l1": 0.01}}
     entries["chair-t0/tow3d"].update(status="failed", reached=False)  # not paired: out of the metric's tables
     settings = SimpleNamespace(out=".", fid_weights=None)
     rep = _Report(SimpleNamespace(entries=entries), settings, None, None, None)
     r = rep.differences("tune", "psnr")
     vals, ns = rep.table_values("tune", ["drag3d", "tow3d"], "psnr")
-    assert ns == {"chair": 3, "car": 4} and r["n"] == 7
+    assert ns == {"chair": 3, "car": 4} and r["n"] == r["tasks"] == 7  # no suite: each task is its own unit
     assert r["mean"] == pytest.approx(vals[("average", "tow3d")] - vals[("average", "drag3d")], abs=1e-12)
-    car = [entries[f"car-t{i}/tow3d"]["image"]["psnr"] - entries[f"car-t{i}/drag3d"]["image"]["psnr"] for i in range(4)]
+    psnr = lambda t, m: entries[f"{t}/{m}"]["image"]["psnr"]  # noqa: E731
+    car = [psnr(f"car-t{i}", "tow3d") - psnr(f"car-t{i}", "drag3d") for i in range(4)]
     only_car = _Report(SimpleNamespace(entries={k: e for k, e in entries.items() if e["category"] == "car"}),
                        settings, None, None, None).differences("tune", "psnr")
     ci = ss.ttest_1samp(car, 0.0).confidence_interval(0.95)
     assert (only_car["lo"], only_car["hi"]) == pytest.approx((ci.low, ci.high), abs=1e-9)
     assert rep.differences("tune", "fd_effnet") is None  # set-level: no per-task difference
+    # lower is better: ToW3D's lower Hausdorff counts as better, and its interval lies below 0
+    hd = rep.differences("tune", "hausdorff")
+    assert (hd["task_better"], hd["task_worse"], hd["hi"] < 0) == (7, 0, True)
+    assert rep.resolved(hd, False) == "ToW3D better" and rep.resolved(hd, True) == "Drag3D better"
+    assert r["lo"] < 0 < r["hi"] and rep.resolved(r, True) == rep.resolved(r, False) == "not resolved"
     # reached, over every task with both entries (a failed edit did not reach): Drag3D reached t0 and t2, ToW3D
     # t0-t2 except the failed chair-t0, so ToW3D alone reached chair-t1 and car-t1, Drag3D alone chair-t0
     rp = rep.reached_pairs("tune")
@@ -578,17 +607,49 @@ def test_report_paired_table_and_reached_pairs():
     assert rp == {"n": 8, "only_a": only_a, "only_b": only_b, "p": ss.binomtest(only_b, only_a + only_b).pvalue}
     # on the tasks both reached: t2 of both categories and car-t0
     rb = rep.differences("tune", "psnr", both_reached=True)
-    both = [(c, i) for c, i in (("chair", 2), ("car", 0), ("car", 2))]
-    d = {c: [entries[f"{c}-t{i}/tow3d"]["image"]["psnr"] - entries[f"{c}-t{i}/drag3d"]["image"]["psnr"]
-             for cc, i in both if cc == c] for c in ("chair", "car")}
-    assert rb["n"] == 3 and rb["mean"] == pytest.approx((d["chair"][0] + np.mean(d["car"])) / 2, abs=1e-12)
+    d_car = [psnr(f"car-t{i}", "tow3d") - psnr(f"car-t{i}", "drag3d") for i in (0, 2)]
+    d_chair = psnr("chair-t2", "tow3d") - psnr("chair-t2", "drag3d")
+    assert rb["n"] == 3 and rb["mean"] == pytest.approx((d_chair + np.mean(d_car)) / 2, abs=1e-12)
     assert rb["lo"] is None  # one task in the chair stratum
     table = rep.paired_table("tune")
-    assert table[2].startswith(f"| PSNR ↑ | all, 7 | {r['mean']:+.3f} | [{r['lo']:+.3f}, {r['hi']:+.3f}] |")
-    assert any(row.startswith(f"| PSNR ↑ | both reached, 3 | {rb['mean']:+.3f} | n/a |") for row in table)
-    assert table[-1] == (f"| reached | all, 8 | ToW3D only {only_b}, Drag3D only {only_a} | | | | McNemar "
-                         f"exact {rp['p']:.3f} | |")
+    assert table[2] == (f"| PSNR ↑ | all, 7 (7) | {r['mean']:+.3f} | [{r['lo']:+.3f}, {r['hi']:+.3f}] | "
+                        f"{r['p_t']:.3f} | {r['task_better']} / {r['task_worse']} / 0 | {r['p_sign']:.3f} | "
+                        "not resolved |")
+    assert any(row.startswith("| HD x100 ↓ | all, 7 (7) |") and row.endswith("| 7 / 0 / 0 | 0.016 | ToW3D better |")
+               for row in table)
+    assert any(row.startswith(f"| PSNR ↑ | both reached, 3 (3) | {rb['mean']:+.3f} | n/a |") for row in table)
+    assert table[-1] == (f"| reached | all tasks, 8 | ToW3D only {only_b}, Drag3D only {only_a} | | | | McNemar "
+                         f"exact (tasks) {rp['p']:.3f} | |")
     assert rep.paired_table("heldout") == []
+    verdict = "\n".join(rep.verdict("tune"))
+    assert f"paired 95% CI [{hd['lo']:+.3f}, {hd['hi']:+.3f}]: ToW3D better" in verdict
+    assert f"paired 95% CI [{r['lo']:+.3f}, {r['hi']:+.3f}]: **not resolved**" in verdict
+    # the figure gets every row oriented so that positive = ToW3D better
+    drawn = {}
+    monkeypatch.setattr(report_mod, "difference_plot", lambda path, title, rows, note="": drawn.update(rows=rows))
+    rep.paired_figure("tune", tmp_path, "figs")
+    rows = {row[0]: row for row in drawn["rows"]}
+    label, by_cat, mean, lo, hi = rows["HD x100 (Drag3D - ToW3D)"]
+    assert mean == pytest.approx(-hd["mean"]) and (lo, hi) == pytest.approx((-hd["hi"], -hd["lo"])) and 0 < lo < hi
+    assert all(v > 0 for vs in by_cat.values() for v in vs) and len(by_cat["chair"]) == 3
+    assert rows["PSNR (ToW3D - Drag3D)"][2] == pytest.approx(r["mean"])
+
+    # shapes as units: with the suite saying t0/t1 and t2/t3 of each category share a shape, each shape's mean
+    # difference counts once
+    suite = SimpleNamespace(tasks=[SimpleNamespace(id=f"{c}-t{i}", category=c, task={"seed": 10 * (i // 2)})
+                                   for c in ("chair", "car") for i in range(4)])
+    rep_s = _Report(SimpleNamespace(entries=entries), settings, suite, None, None)
+    assert rep_s.shape_of("car-t3") == "car-seed10" and rep_s.shape_of("nope") == "nope"
+    rs = rep_s.differences("tune", "psnr")
+    shape_means = {"chair": [psnr("chair-t1", "tow3d") - psnr("chair-t1", "drag3d"),
+                             np.mean([psnr(f"chair-t{i}", "tow3d") - psnr(f"chair-t{i}", "drag3d") for i in (2, 3)])],
+                   "car": [np.mean(car[:2]), np.mean(car[2:])]}
+    from tow3d_warp.evaluation.stats import paired_difference
+
+    ref = paired_difference(shape_means, higher_is_better=True)
+    assert rs["n"] == 4 and rs["tasks"] == 7
+    assert (rs["mean"], rs["lo"], rs["hi"]) == pytest.approx((ref["mean"], ref["lo"], ref["hi"]), abs=1e-12)
+    assert rep_s.paired_table("tune")[2].startswith("| PSNR ↑ | all, 7 (4) |")
 
 
 def test_difference_plot_puts_better_tasks_right_of_the_line(tmp_path):

@@ -384,15 +384,43 @@ class _Report:
 
     # ------------------------------------------------------------------ paired statistics
 
+    def shape_of(self, task: str) -> str:
+        """The generated shape a drag task edits, ``<category>-seed<seed>`` (the suite's plan puts two drag tasks on
+        each shape, so tasks of one shape are not independent); the task id itself without a suite record."""
+        for t in getattr(self.suite, "tasks", ()) or ():
+            if t.id == task and "seed" in t.task:
+                return f"{t.category}-seed{t.task['seed']}"
+        return task
+
     def differences(self, split, metric, a="drag3d", b="tow3d", both_reached=False) -> dict | None:
         """``stats.paired_difference`` of method b - method a on the paired drag tasks of ``split`` (a per-task
         metric; the Frechet distances are set-level and have no per-task difference); with ``both_reached``, only
-        on the tasks that both methods finished (an unfinished edit changes less of the shape)."""
+        on the tasks that both methods finished (an unfinished edit changes less of the shape). The statistical
+        units are the shapes (each shape's mean difference over its tasks), the categories the strata, so ``mean``
+        is the difference of the tables' averages when every shape keeps all its tasks; the result adds ``tasks``
+        and the per-task ``task_better`` / ``task_worse`` / ``task_ties`` counts."""
         diffs = self.task_differences(split, metric, a, b, both_reached)
-        return None if diffs is None else paired_difference(diffs, higher_is_better=METRICS[metric][1])
+        if diffs is None:
+            return None
+        hib = METRICS[metric][1]
+        units = {}
+        for cat, per_task in diffs.items():
+            shapes: dict = {}
+            for t, d in per_task.items():
+                shapes.setdefault(self.shape_of(t), []).append(d)
+            units[cat] = [sum(v) / len(v) for v in shapes.values()]
+        r = paired_difference(units, higher_is_better=hib)
+        if r is None:
+            return None
+        ds = [d for per_task in diffs.values() for d in per_task.values()]
+        r["tasks"] = len(ds)
+        r["task_better"] = sum((d > 0) if hib else (d < 0) for d in ds)
+        r["task_ties"] = sum(d == 0 for d in ds)
+        r["task_worse"] = len(ds) - r["task_better"] - r["task_ties"]
+        return r
 
     def task_differences(self, split, metric, a="drag3d", b="tow3d", both_reached=False) -> dict | None:
-        """{category: [b - a per paired drag task]} (None for a set-level metric)."""
+        """{category: {task: b - a}} over the paired drag tasks (None for a set-level metric)."""
         if metric not in _ENTRY_METRICS:
             return None
         diffs = {}
@@ -401,8 +429,8 @@ class _Report:
             if both_reached:
                 ts = [t for t in ts if self.entry(t, a).get("reached") and self.entry(t, b).get("reached")]
             if ts:
-                diffs[cat] = [_ENTRY_METRICS[metric](self.entry(t, b)) - _ENTRY_METRICS[metric](self.entry(t, a))
-                              for t in ts]
+                diffs[cat] = {t: _ENTRY_METRICS[metric](self.entry(t, b)) - _ENTRY_METRICS[metric](self.entry(t, a))
+                              for t in ts}
         return diffs
 
     def paired_figure(self, split, fig_dir: Path, rel: str) -> list[str]:
@@ -416,12 +444,13 @@ class _Report:
             sign = 1.0 if hib else -1.0
             lo, hi = (None, None) if r["lo"] is None else sorted((sign * r["lo"], sign * r["hi"]))
             rows.append((f"{lab} ({'ToW3D - Drag3D' if hib else 'Drag3D - ToW3D'})",
-                         {c: [sign * v for v in vs] for c, vs in diffs.items()}, sign * r["mean"], lo, hi))
+                         {c: [sign * v for v in vs.values()] for c, vs in diffs.items()}, sign * r["mean"], lo, hi))
         if not rows:
             return []
         name = f"paired_{split}.png"
         difference_plot(fig_dir / name, f"Paired differences per drag task, {SPLIT_TITLES[split]}", rows,
-                        note="right of the line: ToW3D better; diamond: mean of the category means; bar: 95% CI")
+                        note="right of the line: ToW3D better; diamond: mean of the category means; bar: 95% CI "
+                             "(over shapes)")
         return [f"![paired differences, {split}]({rel}/{name})", ""]
 
     def reached_pairs(self, split, a="drag3d", b="tow3d") -> dict:
@@ -453,25 +482,28 @@ class _Report:
     def paired_table(self, split) -> list[str]:
         if not {"drag3d", "tow3d"} <= set(self.methods):
             return []
-        head = ["Metric", "tasks", "ToW3D − Drag3D", "95% CI", "t-test p", "tasks ToW3D better / worse / tied",
-                "sign-test p", "95% CI says"]
+        rp = self.reached_pairs(split)
+        if rp["n"] == 0:
+            return []
+        head = ["Metric", "drag tasks (shapes)", "ToW3D − Drag3D", "95% CI", "t-test p",
+                "tasks ToW3D better / worse / tied", "sign-test p (shapes)", "95% CI says"]
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        pval = lambda p: "n/a" if p is None else ("< 0.001" if p < 0.001 else f"{p:.3f}")  # noqa: E731
         for both in (False, True):
             for k in self.image_metrics() + self.mesh_metrics():
                 r = self.differences(split, k, both_reached=both)
                 if r is None:
                     continue
+                if both and r["tasks"] == (self.differences(split, k) or {}).get("tasks"):
+                    continue  # every paired task was finished by both: the 'all' row says it
                 lab, hib, dec = METRICS[k]
                 ci = "n/a" if r["lo"] is None else f"[{r['lo']:+.{dec + 1}f}, {r['hi']:+.{dec + 1}f}]"
-                p_t = "n/a" if r["p_t"] is None else f"{r['p_t']:.3f}"
-                lines.append(f"| {lab} {'↑' if hib else '↓'} | {'both reached' if both else 'all'}, {r['n']} | "
-                             f"{r['mean']:+.{dec + 1}f} | {ci} | {p_t} | {r['better']} / {r['worse']} / {r['ties']} "
-                             f"| {r['p_sign']:.3f} | {self.resolved(r, hib)} |")
-        rp = self.reached_pairs(split)
-        if rp["n"] == 0:
-            return []
-        lines.append(f"| reached | all, {rp['n']} | ToW3D only {rp['only_b']}, Drag3D only {rp['only_a']} | | | "
-                     f"| McNemar exact {rp['p']:.3f} | |")
+                lines.append(f"| {lab} {'↑' if hib else '↓'} | {'both reached' if both else 'all'}, {r['tasks']} "
+                             f"({r['n']}) | {r['mean']:+.{dec + 1}f} | {ci} | {pval(r['p_t'])} | {r['task_better']} / "
+                             f"{r['task_worse']} / {r['task_ties']} | {pval(r['p_sign'])} | "
+                             f"{self.resolved(r, hib)} |")
+        lines.append(f"| reached | all tasks, {rp['n']} | ToW3D only {rp['only_b']}, Drag3D only {rp['only_a']} | | "
+                     f"| | McNemar exact (tasks) {pval(rp['p'])} | |")
         return lines
 
     # ------------------------------------------------------------------ verdict
@@ -508,7 +540,9 @@ class _Report:
             if r is not None and r["lo"] is not None:
                 verdict = self.resolved(r, hib)
                 txt += (f"; paired 95% CI [{r['lo']:+.{dec + 1}f}, {r['hi']:+.{dec + 1}f}]: "
-                        + ("resolved" if verdict != "not resolved" else "**not resolved**"))
+                        + (f"{verdict}" if verdict != "not resolved" else "**not resolved**"))
+            elif r is not None:
+                txt += "; paired 95% CI n/a (a category with fewer than two shapes)"
             if wins:
                 txt += f"; better in {', '.join(wins)}"
             if losses:
@@ -701,12 +735,15 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
                   ("Per drag task, ToW3D's value minus Drag3D's; the mean is the difference of the averages above "
                    "(the mean over categories of the per-category mean differences). The 95% confidence interval "
                    "and the t-test take the categories as strata (Student's t, Welch-Satterthwaite degrees of "
-                   "freedom; `tow3d_warp/evaluation/stats.py`); the sign test counts tasks without assuming a "
-                   "distribution. They measure the spread over these tasks only, not the differences between "
-                   "devices or repeated runs. With a handful of tasks per category an unresolved difference is "
-                   "not evidence of no difference. 'both reached': only the drag tasks that both methods "
-                   "finished, since an unfinished edit changes less of the shape; the reached row counts all "
-                   "tasks."), ""]
+                   "freedom; `tow3d_warp/evaluation/stats.py`) and the shapes as units: the suite puts two "
+                   "drag tasks on each generated shape, so each shape's mean difference counts once; the sign "
+                   "test (exact, ties left out) counts shapes too, without assuming a distribution. They measure "
+                   "the spread over these shapes only, not differences between devices or repeated runs; about "
+                   "ten rows are tested at once with no correction, and the tuning split is the one the defaults "
+                   "were tuned on. With two to four shapes per category an unresolved difference is not evidence "
+                   "of no difference. 'both reached': only the drag tasks that both methods finished (an "
+                   "unfinished edit changes less of the shape; a selection on an outcome, so read it as a "
+                   "description); the reached row counts all tasks."), ""]
             L += pt + [""] + rep.paired_figure(split, fig_dir, rel)
         L += [f"### Verdict ({title.lower()})", ""] + rep.verdict(split) + [""]
         L += [f"### Figures ({title.lower()})", ""] + rep.figures(split, fig_dir, rel)
