@@ -651,6 +651,27 @@ def test_report_paired_table_and_reached_pairs(monkeypatch, tmp_path):
     assert (rs["mean"], rs["lo"], rs["hi"]) == pytest.approx((ref["mean"], ref["lo"], ref["hi"]), abs=1e-12)
     assert rep_s.paired_table("tune")[2].startswith("| PSNR ↑ | all, 7 (4) |")
 
+    # Table 3, paired: a third method, structure-only, with the Hausdorff of ToW3D and Drag3D's PSNR
+    assert rep.variant_pairs("tune") == []  # one pair only: the paired differences say it
+    for i in range(4):
+        for cat in ("chair", "car"):
+            e = json.loads(json.dumps(entries[f"{cat}-t{i}/drag3d"]))
+            e["method"] = "structure-only"
+            e["mesh"]["hausdorff"] = entries[f"{cat}-t{i}/tow3d"]["mesh"]["hausdorff"]
+            e["reached"] = i == 1
+            entries[f"{cat}-t{i}/structure-only"] = e
+    rep3 = _Report(SimpleNamespace(entries=entries), settings, suite, None, None)
+    vp = rep3.variant_pairs("tune")
+    names = ["| +SA (b) − Drag3D", "| ToW3D − Drag3D", "| ToW3D − +SA (b)"]
+    assert [row.split(" | ")[0] for row in vp[2:]] == names
+    hd_b = rep3.differences("tune", "hausdorff", "drag3d", "structure-only")
+    assert hd_b["tasks"] == 8 and hd_b["n"] == 4  # chair-t0 is paired here: both entries are ok
+    row = vp[2].split(" | ")
+    assert row[1] == "8 (4)" and row[2] == "+0.00" and row[4].endswith("**b better**")
+    assert row[4].startswith(f"{hd_b['mean']:+.2f} [{hd_b['lo']:+.2f}, {hd_b['hi']:+.2f}]")
+    rp3 = rep3.reached_pairs("tune", "drag3d", "structure-only")  # t1 only against t0, t2: 2 / 4
+    assert (rp3["only_b"], rp3["only_a"]) == (2, 4) and row[6] == f"2 / 4 (McNemar p {rp3['p']:.2f}) |"
+
 
 def test_difference_plot_puts_better_tasks_right_of_the_line(tmp_path):
     from PIL import Image

@@ -470,14 +470,52 @@ class _Report:
         return {"n": n, "only_a": only_a, "only_b": only_b, "p": binomial_two_sided(only_b, only_a + only_b)}
 
     @staticmethod
-    def resolved(r, hib) -> str:
+    def side(r, hib) -> int | None:
+        """+1 where the 95% interval says method b is better, -1 where it says a is, 0 unresolved, None without
+        an interval."""
         if r is None or r["lo"] is None:
-            return "n/a"
+            return None
         if (r["lo"] > 0) if hib else (r["hi"] < 0):
-            return "ToW3D better"
+            return 1
         if (r["hi"] < 0) if hib else (r["lo"] > 0):
-            return "Drag3D better"
-        return "not resolved"
+            return -1
+        return 0
+
+    @classmethod
+    def resolved(cls, r, hib) -> str:
+        return {None: "n/a", 1: "ToW3D better", -1: "Drag3D better", 0: "not resolved"}[cls.side(r, hib)]
+
+    def variant_pairs(self, split) -> list[str]:
+        """Each variant against the baseline, and ToW3D against each single-term variant: the paired mean
+        difference and its 95% interval (shapes as units) of the image and mesh distances, and the tasks only one
+        of the two finished."""
+        pairs = [("drag3d", m) for m in ("structure-only", "semantic-only", "tow3d")]
+        pairs += [(m, "tow3d") for m in ("structure-only", "semantic-only")]
+        pairs = [(a, b) for a, b in pairs if a in self.methods and b in self.methods]
+        if len(pairs) < 2 or self.reached_pairs(split, *pairs[0])["n"] == 0:
+            return []
+        metrics = ("psnr", "ssim", "hausdorff", "chamfer")
+        head = (["Pair (b − a)", "drag tasks (shapes)"] + [f"{METRICS[k][0]} {'↑' if METRICS[k][1] else '↓'}"
+                                                          for k in metrics] + ["reached: only b / only a"])
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for a, b in pairs:
+            cells, n_txt = [], ""
+            for k in metrics:
+                r = self.differences(split, k, a, b)
+                if r is None:
+                    cells.append("n/a")
+                    continue
+                _, hib, dec = METRICS[k]
+                n_txt = f"{r['tasks']} ({r['n']})"
+                txt = f"{r['mean']:+.{dec}f}"
+                if r["lo"] is not None:
+                    txt += f" [{r['lo']:+.{dec}f}, {r['hi']:+.{dec}f}]"
+                mark = {1: " **b better**", -1: " **a better**"}.get(self.side(r, hib), "")
+                cells.append(txt + mark)
+            rp = self.reached_pairs(split, a, b)
+            lines.append(f"| {_label(b)} − {_label(a)} | {n_txt} | " + " | ".join(cells)
+                         + f" | {rp['only_b']} / {rp['only_a']} (McNemar p {rp['p']:.2f}) |")
+        return lines
 
     def paired_table(self, split) -> list[str]:
         if not {"drag3d", "tow3d"} <= set(self.methods):
@@ -721,6 +759,14 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
         L += [f"### Table 2 — meshes ({title.lower()})", ""] + rep._table(split, cmp_, rep.mesh_metrics()) + [""]
         L += [f"### Table 3 — ablation, average over categories ({title.lower()})", ""] + rep.ablation(split) + [""]
         L += [f"### Edit success ({title.lower()}, all tasks)", ""] + rep.success_table(split) + [""]
+        vp = rep.variant_pairs(split)
+        if vp:
+            L += [f"### Table 3, paired — what each term adds ({title.lower()})", "",
+                  ("Per drag task, the second method's value minus the first's, averaged as the tables (the mean "
+                   "over categories), with the 95% confidence interval over shapes as in the paired differences "
+                   "below; **b better** / **a better** where the interval excludes 0. The last column counts the "
+                   "tasks (all kinds) that only one of the two finished."), ""]
+            L += vp + [""]
         gt = rep.gt_table(split)
         if gt:
             L += [f"### Ground-truth tasks ({title.lower()})", "",
