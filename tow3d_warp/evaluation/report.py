@@ -123,6 +123,9 @@ class _Report:
         self._emb: dict = {}
         self._ref: dict = {}
         self._fd: dict = {}
+        self._diffs: dict = {}  # (split, metric, a, b, both_reached) -> differences(); the tables ask more than once
+        self._shapes = {t.id: f"{t.category}-seed{t.task['seed']}" for t in getattr(suite, "tasks", ()) or ()
+                        if "seed" in t.task}
 
     # ------------------------------------------------------------------ selections
 
@@ -387,10 +390,7 @@ class _Report:
     def shape_of(self, task: str) -> str:
         """The generated shape a drag task edits, ``<category>-seed<seed>`` (the suite's plan puts two drag tasks on
         each shape, so tasks of one shape are not independent); the task id itself without a suite record."""
-        for t in getattr(self.suite, "tasks", ()) or ():
-            if t.id == task and "seed" in t.task:
-                return f"{t.category}-seed{t.task['seed']}"
-        return task
+        return self._shapes.get(task, task)
 
     def differences(self, split, metric, a="drag3d", b="tow3d", both_reached=False) -> dict | None:
         """``stats.paired_difference`` of method b - method a on the paired drag tasks of ``split`` (a per-task
@@ -399,6 +399,12 @@ class _Report:
         units are the shapes (each shape's mean difference over its tasks), the categories the strata, so ``mean``
         is the difference of the tables' averages when every shape keeps all its tasks; the result adds ``tasks``
         and the per-task ``task_better`` / ``task_worse`` / ``task_ties`` counts."""
+        key = (split, metric, a, b, both_reached)
+        if key not in self._diffs:
+            self._diffs[key] = self._differences(split, metric, a, b, both_reached)
+        return self._diffs[key]
+
+    def _differences(self, split, metric, a, b, both_reached) -> dict | None:
         diffs = self.task_differences(split, metric, a, b, both_reached)
         if diffs is None:
             return None
