@@ -8,7 +8,8 @@ import pytest
 import torch
 import trimesh
 
-from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, boosted_lr, config_for_method)
+from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, balanced_gradient, boosted_lr,
+                             config_for_method)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -78,6 +79,7 @@ def test_lattice_offsets():
 def test_config_defaults_and_methods():
     c = EditConfig()
     assert (c.lr, c.k_neighbors, c.n_views, c.stop_distance, c.method) == (2e-3, 5, 6, 1e-3, "tow3d")
+    assert c.shove_balance == "norm"
     assert config_for_method("drag3d").method == "drag3d"
     assert (config_for_method("structure-only").structure, config_for_method("structure-only").semantic) == (True, False)
     assert config_for_method("semantic-only").method == "semantic-only"
@@ -101,6 +103,39 @@ def test_config_errors():
         KeepRegion.sphere((0, 0, 0), 0.0)
     with pytest.raises(EditError, match="method 'drag3d' has structure=False, but the config says structure=True"):
         config_for_method("drag3d", structure=True)
+    with pytest.raises(EditError, match=r"^EditConfig.shove_balance must be 'sum' or 'norm', got 'max'$"):
+        EditConfig(shove_balance="max")
+
+
+def _two_terms(p):
+    """Two losses of very different scale sharing one intermediate (so the first gradient must retain the graph),
+    and a keep-like extra term."""
+    y = torch.tanh(p) * 2
+    return 1e3 * (y.sin() ** 2).sum(), (y - 0.3).pow(2).sum(), (p.cos()).sum()
+
+
+def test_balanced_gradient_matches_separate_gradients():
+    torch.manual_seed(0)
+    p = torch.randn(2, 5, 4, dtype=torch.float64, requires_grad=True)
+    want = []
+    for k in range(3):  # each term's gradient from a graph of its own
+        (g,) = torch.autograd.grad(_two_terms(p)[k], p)
+        want.append(g)
+    n1, n2 = want[0].norm(), want[1].norm()
+    assert n1 > 100 * n2  # the case the balance is for
+    s = (n1 + n2) / 2
+    l1, l2, extra = _two_terms(p)
+    got = balanced_gradient([(1.0, l1), (0.5, l2)], p, extra=extra)
+    torch.testing.assert_close(got, s * want[0] / n1 + 0.5 * s * want[1] / n2 + want[2], rtol=1e-12, atol=1e-12)
+    l1, l2, _ = _two_terms(p)
+    got = balanced_gradient([(1.0, l1), (1.0, l2)], p)
+    torch.testing.assert_close(got, s * (want[0] / n1 + want[1] / n2), rtol=1e-12, atol=1e-12)
+    # the two terms pull equally hard, and the sum of the plain gradients would not
+    assert float((got - s * want[1] / n2).norm() / (s * want[1] / n2).norm()) == pytest.approx(1.0, rel=1e-9)
+    # a term that does not pull (zero gradient) adds nothing, and the other keeps its own scale
+    l1, _, _ = _two_terms(p)
+    got = balanced_gradient([(1.0, l1), (1.0, 0.0 * p.sum())], p)
+    torch.testing.assert_close(got, want[0], rtol=1e-12, atol=1e-12)
 
 
 def _boost_reference(lr, history, it, lr_boost, lr_max, window, horizon, stop, margin=2.0):
@@ -586,3 +621,31 @@ def test_structure_free_radius_weights(chair):
         kept = int((w == 1).nonzero()[0])
         drag.pf0[kept] += 1.0
         assert float(s._structure_loss(drag, planes, cfg)) > base + 1e-3
+
+
+def test_shove_balance_in_the_loop(chair, monkeypatch):
+    """"norm" routes ToW3D's shove step through balanced_gradient (once an iteration, the structure and semantic
+    terms with their weights); "sum" does not; a one-term variant is the same either way, bit for bit."""
+    import tow3d_warp.edit as edit
+
+    calls = []
+    real = edit.balanced_gradient
+
+    def spy(terms, param, extra=None):
+        calls.append(([w for w, _ in terms], extra is None))
+        return real(terms, param, extra)
+
+    monkeypatch.setattr(edit, "balanced_gradient", spy)
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    latents = {}
+    for method, balance in (("tow3d", "norm"), ("tow3d", "sum"), ("structure-only", "norm"),
+                            ("structure-only", "sum")):
+        s.set_drag(h[None], t[None])
+        calls.clear()
+        _run(s, config_for_method(method, max_iters=2, shove_balance=balance, w_sem=0.5, **FAST))
+        assert calls == ([([1.0, 0.5], True)] * 2 if (method, balance) == ("tow3d", "norm") else []), calls
+        latents[method, balance] = s.ws[0].clone()
+        s.undo()
+    assert torch.equal(latents["structure-only", "norm"], latents["structure-only", "sum"])
+    assert not torch.allclose(latents["tow3d", "norm"], latents["tow3d", "sum"], atol=1e-6)

@@ -20,7 +20,8 @@ Each iteration:
      ``L_geo = mean |PF_0(s_i) - PF(s'_i)|_1`` over patched features (a 3^3 lattice of tri-plane samples);
    * semantic preservation: the new mesh, coloured by the texture field, is rendered from ``n_views`` orbit
      views with the Warp rasterizer, embedded by an image encoder, and ``L_sem = sum_v (1 - cos(e_v, e0_v))``;
-   * one Adam step (its own optimiser) on ``w_geo L_geo + w_sem L_sem``.
+   * one Adam step (its own optimiser) on ``w_geo L_geo + w_sem L_sem``, each term's gradient first scaled to
+     the same length (``shove_balance``; the semantic gradient is otherwise 100-500 times the structure one).
 3. **Track** the handles on the updated shape: nearest neighbour, in geometry tri-plane feature space, to each
    handle's INITIAL feature among lattice points within ``search_radius`` of the current handle that lie near
    the current surface (|sdf| <= ``surface_band``), refined on a 4x finer lattice.
@@ -191,6 +192,11 @@ class EditConfig:
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights.
+        shove_balance: how the shove step combines L_geo and L_sem when both are on: "norm" (the default) scales
+            each term's gradient to the same length before the weights apply (``balanced_gradient``), "sum" takes
+            the gradient of ``w_geo L_geo + w_sem L_sem`` as the paper writes it. With the default models the
+            semantic gradient is 100-500 times the structure gradient, so the sum is the semantic term alone
+            (docs/METHOD.md has the measurement). The keep term is added unbalanced.
         keep: optional KeepRegion.
         seed: seeds the farthest-point start.
     Speed
@@ -242,6 +248,7 @@ class EditConfig:
     w_geo: float = 1.0
     w_sem: float = 1.0
     w_keep: float = 20.0
+    shove_balance: str = "norm"
     keep: KeepRegion | None = None
     seed: int = 0
     mesh_band: int = 3
@@ -273,6 +280,8 @@ class EditConfig:
         if (not isinstance(self.lr_boost, (int, float)) or isinstance(self.lr_boost, bool)
                 or not math.isfinite(self.lr_boost) or self.lr_boost < 1):
             raise EditError(f"EditConfig.lr_boost must be a number >= 1 (1: a fixed rate), got {self.lr_boost!r}")
+        if self.shove_balance not in ("sum", "norm"):
+            raise EditError(f"EditConfig.shove_balance must be 'sum' or 'norm', got {self.shove_balance!r}")
         if self.search_step > self.search_radius:
             raise EditError(f"EditConfig.search_step ({self.search_step}) must not exceed search_radius "
                             f"({self.search_radius})")
@@ -790,25 +799,38 @@ class EditSession:
                     with self._phase("mesh"):
                         mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
                     shove = ws_geo.new_zeros(())
+                    terms = []
                     if config.structure:
                         with self._phase("structure"), torch.no_grad():
                             drag.structure = self._track_structure(drag, mesh, config)
                         with self._phase("structure"):
                             l_geo = self._structure_loss(drag, planes.geo, config)
                         shove = shove + config.w_geo * l_geo
+                        terms.append((config.w_geo, l_geo))
                         pending["structure"] = l_geo.detach()
                     if config.semantic:
                         l_sem = self._semantic_loss(drag, mesh, config, encoder)
                         shove = shove + config.w_sem * l_sem
+                        terms.append((config.w_sem, l_sem))
                         pending["semantic"] = l_sem.detach()
-                    if drag.keep_points is not None:
-                        shove = shove + config.w_keep * self._keep_loss(drag, planes.geo)
-                    opt_shove.zero_grad(set_to_none=True)
-                    if shove.requires_grad:
+                    keep_loss = self._keep_loss(drag, planes.geo) if drag.keep_points is not None else None
+                    if config.shove_balance == "norm" and len(terms) == 2:
                         with self._phase("backward"):
-                            shove.backward()
+                            grad = balanced_gradient(terms, param, extra=None if keep_loss is None
+                                                     else config.w_keep * keep_loss)
                         with self._phase("optimiser"):
+                            opt_shove.zero_grad(set_to_none=True)
+                            param.grad = grad
                             opt_shove.step()
+                    else:
+                        if keep_loss is not None:
+                            shove = shove + config.w_keep * keep_loss
+                        opt_shove.zero_grad(set_to_none=True)
+                        if shove.requires_grad:
+                            with self._phase("backward"):
+                                shove.backward()
+                            with self._phase("optimiser"):
+                                opt_shove.step()
                     del planes, mesh, shove
 
                 # one host synchronisation for the losses and the latent's finiteness
@@ -1175,6 +1197,30 @@ class EditSession:
         step = torch.where(g2 > 1e-12, step * (max_step / norm.clamp_min(1e-12)).clamp(max=1.0), torch.zeros_like(step))
         wanted = (sdf.detach() - level).abs() / g2[:, 0].sqrt().clamp_min(1e-6)
         return p + step, (wanted - step.norm(dim=1)).clamp(0.0, 1.0)
+
+
+def balanced_gradient(terms, param: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+    """The shove step's gradient with ``EditConfig.shove_balance`` = "norm": for weighted terms ``[(w_i, L_i)]``,
+    ``sum_i w_i s g_i / |g_i|`` with ``g_i`` = dL_i/dparam and ``s`` the mean of the |g_i|, plus the gradient of
+    ``extra`` (the keep term, not balanced). Each term thus pulls with the same strength whatever its scale (with
+    the default models the semantic term's gradient is 100-500 times the structure term's, docs/METHOD.md); a term
+    whose gradient is below 1e-6 of the largest one adds nothing (rather than its amplified rounding)."""
+    grads = []
+    for k, (_, loss) in enumerate(terms):
+        last = k == len(terms) - 1 and extra is None
+        g, = torch.autograd.grad(loss, param, retain_graph=not last, allow_unused=True)
+        # a clone: a CUDA-graph replay of the synthesis reuses its gradient buffer in the next backward
+        grads.append(torch.zeros_like(param) if g is None else g.clone())
+    norms = torch.stack([g.norm() for g in grads])
+    live = norms > 1e-6 * norms.max()
+    scale = (norms * live).sum() / live.sum().clamp_min(1)  # the mean over the terms that pull at all
+    coef = torch.where(live, scale / norms.clamp_min(torch.finfo(norms.dtype).tiny), torch.zeros_like(norms))
+    out = sum(w * c * g for (w, _), c, g in zip(terms, coef, grads))
+    if extra is not None:
+        g, = torch.autograd.grad(extra, param, allow_unused=True)
+        if g is not None:
+            out = out + g
+    return out
 
 
 def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
