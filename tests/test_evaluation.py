@@ -288,6 +288,9 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         assert e["mesh"]["chamfer_l1"] == pytest.approx(0.5 * (dab.mean() + dba.mean()), rel=1e-6)
         assert e["mesh"]["hausdorff"] == pytest.approx(max(dab.max(), dba.max()), rel=1e-6)
     report = (out / "report.md").read_text()
+    dg = runner_mod.edit_defaults_digest
+    assert (f"EditConfig defaults digest per method: drag3d `{dg('drag3d')}`, structure-only `{dg('structure-only')}`, "
+            f"semantic-only `{dg('semantic-only')}`, tow3d `{dg('tow3d')}`.") in report
     for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
                     "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |",
                     "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached | all tasks, 1 |"):
@@ -305,22 +308,26 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert "was written with other settings (max_iters 2 there, 3 here)" in err
     # so is a resume after a change of the engine's EditConfig defaults (not only of --set overrides)
     digest = runner_mod.edit_defaults_digest
-    was = digest()
-    monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda: "0" * 12)
+    was = digest("drag3d")
+    monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda m: "0" * 12 if m == "tow3d" else digest(m))
     assert eval_main(_args(out)) == 2
-    assert (f"its entries were computed with other EditConfig defaults (digest {was}; this engine's are "
-            f"000000000000); use another --out" in capsys.readouterr().err)
+    assert (f"its tow3d entries were computed with other EditConfig defaults (digest {digest('tow3d')}; this "
+            f"engine's are 000000000000); use another --out" in capsys.readouterr().err)
     # ... while the report alone, which runs no edit, is still written from it
     assert eval_main(_args(out, "--report-only")) == 0
     monkeypatch.setattr(runner_mod, "edit_defaults_digest", digest)
-    # the digest follows the defaults
+    # the digest follows the defaults; a field only ToW3D reads (shove_balance) changes ToW3D's digest alone
     import tow3d_warp.edit as edit_mod
 
     real_config = edit_mod.EditConfig
+    both = {m: digest(m) for m in ("drag3d", "structure-only", "semantic-only", "tow3d")}
+    assert len({both["drag3d"], both["structure-only"], both["semantic-only"]}) == 1 and both["tow3d"] != was
     monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(lr_boost=1.0))
-    assert digest() != was
+    assert all(digest(m) != both[m] for m in both)
+    monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(shove_balance="sum"))
+    assert [digest(m) == both[m] for m in both] == [True, True, True, False]
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
-    assert digest() == was
+    assert digest("drag3d") == was
 
     # 4) the two methods' entries as if run in two processes, merged back into one folder
     import shutil
@@ -361,6 +368,35 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert merge(parts["tow3d"], merged) == 0
     assert "0 entries merged from 2 folder(s), 2 in all" in capsys.readouterr().out
     assert json.loads((merged / "results.json").read_text())["runs"] == m["runs"]
+    assert m["settings"]["edit_defaults"] == {"drag3d": digest("drag3d"), "tow3d": digest("tow3d")}
+    # the defaults digest is per method: a folder whose ToW3D entries come from other defaults is refused for
+    # them, and gives its Drag3D entry with --methods drag3d
+    stale = tmp_path / "stale"
+    shutil.copytree(out, stale)
+    st = json.loads((stale / "results.json").read_text())
+    st["settings"]["edit_defaults"] = "f" * 12  # one digest for all, as files before the per-method digests
+    (stale / "results.json").write_text(json.dumps(st))
+    fresh = tmp_path / "fresh"
+
+    def merge_into(target, methods, *dirs):
+        args = _args(target)
+        args[args.index("--methods") + 1] = methods
+        return eval_main(args + [x for d in dirs for x in ("--merge-from", str(d))])
+
+    assert merge_into(fresh, "drag3d,tow3d", parts["tow3d"], stale) == 2
+    assert (f"{stale / 'results.json'}: its tow3d entries were computed with other EditConfig defaults (digest "
+            f"ffffffffffff) than those in {parts['tow3d'] / 'results.json'} (digest {digest('tow3d')})"
+            in capsys.readouterr().err)
+    assert not (fresh / "results.json").exists()
+    assert merge_into(fresh, "tow3d", parts["tow3d"]) == 0
+    assert merge_into(fresh, "drag3d,tow3d", stale) == 2
+    assert (f"{stale / 'results.json'}: its tow3d entries were computed with other EditConfig defaults (digest "
+            f"ffffffffffff) than those in {fresh / 'results.json'} (digest {digest('tow3d')})"
+            in capsys.readouterr().err)
+    assert merge_into(fresh, "drag3d", stale) == 0
+    assert "1 entries merged from 1 folder(s), 2 in all" in capsys.readouterr().out
+    assert json.loads((fresh / "results.json").read_text())["settings"]["edit_defaults"] == {
+        "drag3d": "f" * 12, "tow3d": digest("tow3d")}
     # other results, other settings, another model: refused, nothing written
     before = (merged / "results.json").read_text()
     bad = json.loads((parts["tow3d"] / "results.json").read_text())
@@ -377,11 +413,12 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert merge(parts["tow3d"]) == 2
     err = capsys.readouterr().err
     assert "was run with other settings than" in err and "(differ: max_iters)" in err
+    bad["settings"]["max_iters"] = 2
     del bad["settings"]["edit_defaults"]  # a folder from before the digest was recorded
     (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
     assert merge(parts["tow3d"]) == 2
-    assert ("its entries were computed with other EditConfig defaults (none recorded: written before the results "
-            "recorded the defaults' digest) than") in capsys.readouterr().err
+    assert ("its tow3d entries were computed with other EditConfig defaults (none recorded: written before the "
+            "results recorded the defaults' digest) than those in") in capsys.readouterr().err
     assert (merged / "results.json").read_text() == before
     assert merge(tmp_path / "nope") == 2
     assert f"--merge-from {tmp_path / 'nope'}: no results.json there" in capsys.readouterr().err

@@ -39,7 +39,8 @@ def _parser() -> _Parser:
                        "(rerun the same command to resume).")
     p.add_argument("--suite", default="default", help="a shipped suite name or a suite folder (default: default)")
     p.add_argument("--methods", default=",".join(METHOD_ORDER),
-                   help="comma-separated methods (default: all four: drag3d,structure-only,semantic-only,tow3d)")
+                   help="comma-separated methods (default: all four: drag3d,structure-only,semantic-only,tow3d); "
+                        "with --merge-from, only these methods' entries are taken")
     p.add_argument("--categories", default="chair,table,car", help="comma-separated categories (default: all)")
     p.add_argument("--split", default="all", help="tune, heldout or all (default)")
     p.add_argument("--tasks", default=None, help="comma-separated task ids or names (fnmatch patterns allowed)")
@@ -184,7 +185,7 @@ def _main(p, args, argv) -> int:
 
         _check_out(out)
         try:
-            store, added = merge_results(out, args.merge_from)
+            store, added = merge_results(out, args.merge_from, methods=settings.methods)
         except EvalError as exc:
             raise _UsageError(str(exc)) from None
         print(f"{store.path}: {added} entries merged from {len(args.merge_from)} folder(s), {len(store.entries)} in all")

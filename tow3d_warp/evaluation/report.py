@@ -698,6 +698,13 @@ def _x100(v):
     return None if v is None else 100 * v
 
 
+def _defaults_sentence(d) -> str:
+    """The EditConfig defaults digest(s) of a results header, for the report's settings line."""
+    if isinstance(d, dict) and d:
+        return " EditConfig defaults digest per method: " + ", ".join(f"{m} `{v}`" for m, v in d.items()) + "."
+    return f" EditConfig defaults digest `{d}`." if d else ""
+
+
 def _command(run) -> str:
     argv = run.get("argv")
     if argv is None:
@@ -736,7 +743,8 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
     L += ["", (f"Settings: max_iters {k.get('max_iters')}, {k.get('n_views')} evaluation views at "
                f"{k.get('render_resolution')} px, {k.get('surface_points')} surface samples per mesh, EditConfig "
                f"overrides {k.get('config') or 'none'}, FD reference {settings.fd_samples} unedited samples x "
-               f"{settings.n_views} views per category."), ""]
+               f"{settings.n_views} views per category."
+               + _defaults_sentence(k.get("edit_defaults"))), ""]
     L += ["Metric definitions (details in `tow3d_warp/evaluation/metrics_image.py` and `report.py`):", "",
           "- Images: the edited and the original mesh rendered from the same evaluation views (azimuths 30 + 60 k "
           "degrees, elevation 25, between the semantic loss's views). PSNR and SSIM (Wang et al.: Gaussian "

@@ -104,7 +104,8 @@ class EvalSettings:
         of ``--set`` overrides) are not mixed with later ones."""
         return {"max_iters": self.max_iters, "n_views": self.n_views, "render_resolution": self.render_resolution,
                 "surface_points": self.surface_points, "config": dict(sorted(self.config.items())),
-                "lpips": self.lpips_weights is not None, "edit_defaults": edit_defaults_digest()}
+                "lpips": self.lpips_weights is not None,
+                "edit_defaults": {m: edit_defaults_digest(m) for m in METHOD_ORDER}}
 
 
 def _defaults_note(digest) -> str:
@@ -112,12 +113,31 @@ def _defaults_note(digest) -> str:
             else "none recorded: written before the results recorded the defaults' digest")
 
 
-def edit_defaults_digest() -> str:
-    """12 hex digits of the sha256 of the default EditConfig (its JSON, without the method switches)."""
+# EditConfig fields that only some methods read, left out of the other methods' digests: a change of one of them
+# (or its addition) does not invalidate the entries of methods that never read it. shove_balance combines the
+# shove's two terms, which only ToW3D has.
+METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",)}
+
+
+def edit_defaults_digest(method: str) -> str:
+    """12 hex digits of the sha256 of the default EditConfig as ``method`` reads it (its JSON, without the
+    method switches and the fields of METHOD_ONLY_FIELDS that are not the method's)."""
     from ..edit import EditConfig
 
-    d = {k: v for k, v in EditConfig().to_dict().items() if k not in ("structure", "semantic", "method")}
+    d = {k: v for k, v in EditConfig().to_dict().items() if k not in ("structure", "semantic", "method")
+         and method in METHOD_ONLY_FIELDS.get(k, (method,))}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def defaults_digest_of(header: dict, method: str) -> str | None:
+    """The EditConfig defaults digest a results header records for ``method``'s entries: one per method, or
+    (files written before the digests were per method) one for all, or None (none recorded)."""
+    d = (header.get("settings") or {}).get("edit_defaults")
+    return d.get(method) if isinstance(d, dict) else d
+
+
+def _without_defaults(settings) -> dict:
+    return {k: v for k, v in (settings or {}).items() if k != "edit_defaults"}
 
 
 def entry_key(task_id: str, method: str) -> str:
@@ -198,18 +218,18 @@ class ResultsStore:
             if was is not None and was != sha:
                 raise EvalError(f"{path}: its {cat} entries were computed with another {cat} model (sha256 "
                                 f"{was[:12]}, now {sha[:12]}); use another --out")
-        was_defaults = (old.get("settings") or {}).get("edit_defaults")
-        if was_defaults != new["settings"].get("edit_defaults"):
-            raise EvalError(f"{path}: its entries were computed with other EditConfig defaults ("
-                            f"{_defaults_note(was_defaults)}; this engine's are {new['settings'].get('edit_defaults')}"
-                            f"); use another --out")
-        if old.get("settings") != new["settings"]:
-            diff = [f"{k} {old['settings'].get(k)!r} there, {new['settings'].get(k)!r} here"
-                    for k in sorted(set(old.get("settings") or {}) | set(new["settings"]))
-                    if (old.get("settings") or {}).get(k) != new["settings"].get(k)]
+        for m in sorted({e.get("method") for e in store.entries.values()} - {None}):
+            was, now = defaults_digest_of(old, m), defaults_digest_of(new, m)
+            if was != now:
+                raise EvalError(f"{path}: its {m} entries were computed with other EditConfig defaults ("
+                                f"{_defaults_note(was)}; this engine's are {now}); use another --out")
+        a, b = _without_defaults(old.get("settings")), _without_defaults(new["settings"])
+        if a != b:
+            diff = [f"{k} {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(set(a) | set(b))
+                    if a.get(k) != b.get(k)]
             raise EvalError(f"{path}: was written with other settings ({'; '.join(diff)}); rerun with the same "
                             f"flags or use another --out")
-        store.header = {**old, "models": {**(old.get("models") or {}), **new["models"]}}
+        store.header = {**old, "models": {**(old.get("models") or {}), **new["models"]}, "settings": new["settings"]}
         return store
 
     def to_dict(self) -> dict:
@@ -628,10 +648,13 @@ def _copy_atomic(src: Path, dest: Path) -> None:
         shutil.copy2(src, tmp)
 
 
-def merge_results(out, sources) -> tuple[ResultsStore, int]:
+def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     """Merge the entries of other result folders (runs split over processes or machines, e.g. one per method)
-    into ``out`` (created from the first source when it has no results.json). Every source must have been run
-    on the same suite (digest) with the same result-changing settings and models as ``out``; an entry present in
+    into ``out`` (created from the first source when it has no results.json); with ``methods``, only the
+    entries of those methods are taken from the sources. Every source must have been run on the same suite
+    (digest) with the same result-changing settings and models as ``out``, and the entries of one method must
+    all come from the same EditConfig defaults (digest per method; entries of different methods may differ where
+    a default only one of them reads changed); an entry present in
     two places with different contents is refused, and nothing is written when a check fails. For each entry
     added, the runs it came from are appended (indices remapped) and its files (``<task>__<method>.*`` under
     latents/, previews/, renders/ and cache/emb/) are copied over whatever ``out`` holds under that name (leftovers
@@ -655,6 +678,9 @@ def merge_results(out, sources) -> tuple[ResultsStore, int]:
     else:
         raise EvalError("nothing to merge: give at least one result folder other than --out")
     entries, runs, models = dict(store.entries), list(store.runs), dict(store.header.get("models") or {})
+    # the defaults digest of each method's entries, and the file it was first seen in
+    digests = {e["method"]: (defaults_digest_of(store.header, e["method"]), target_path)
+               for e in entries.values() if "method" in e}
     added: list[tuple[Path, str]] = []  # (source folder, file stem) of every entry taken
     for src, folder in zip(srcs, folders):
         a, b = store.header, src.header
@@ -662,22 +688,27 @@ def merge_results(out, sources) -> tuple[ResultsStore, int]:
             raise EvalError(f"{src.path}: was run on another suite (digest "
                             f"{str((b.get('suite') or {}).get('digest'))[:12]}) than {target_path} "
                             f"({str((a.get('suite') or {}).get('digest'))[:12]})")
-        da, db = (a.get("settings") or {}).get("edit_defaults"), (b.get("settings") or {}).get("edit_defaults")
-        if da != db:
-            raise EvalError(f"{src.path}: its entries were computed with other EditConfig defaults "
-                            f"({_defaults_note(db)}) than {target_path}'s ({_defaults_note(da)})")
-        if a.get("settings") != b.get("settings"):
-            diff = [k for k in sorted(set(a.get("settings") or {}) | set(b.get("settings") or {}))
-                    if (a.get("settings") or {}).get(k) != (b.get("settings") or {}).get(k)]
+        sa, sb = _without_defaults(a.get("settings")), _without_defaults(b.get("settings"))
+        if sa != sb:
+            diff = [k for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)]
             raise EvalError(f"{src.path}: was run with other settings than {target_path} (differ: "
                             f"{', '.join(diff)})")
+        taken = {k: e for k, e in src.entries.items() if methods is None or e.get("method") in methods}
+        for m in sorted({e.get("method") for e in taken.values()} - {None}):
+            d = defaults_digest_of(b, m)
+            if m not in digests:
+                digests[m] = (d, src.path)
+            elif digests[m][0] != d:
+                raise EvalError(f"{src.path}: its {m} entries were computed with other EditConfig defaults "
+                                f"({_defaults_note(d)}) than those in {digests[m][1]} "
+                                f"({_defaults_note(digests[m][0])})")
         for cat, sha in (b.get("models") or {}).items():
             if models.get(cat) not in (None, sha):
                 raise EvalError(f"{src.path}: its {cat} entries come from another {cat} model (sha256 {sha[:12]}, "
                                 f"{target_path} has {models[cat][:12]})")
             models[cat] = sha
         run_map: dict[int, int] = {}
-        for key, e in src.entries.items():
+        for key, e in taken.items():
             if key in entries:
                 same = {k: v for k, v in entries[key].items() if k != "run"} == \
                     {k: v for k, v in e.items() if k != "run"}
@@ -711,7 +742,9 @@ def merge_results(out, sources) -> tuple[ResultsStore, int]:
                     dest = out / sub / f.relative_to(base)
                     if f.is_file() and not dest.exists():
                         _copy_atomic(f, dest)
-    store.header = {**store.header, "models": models}
+    per_method = {m: d for m, (d, _) in sorted(digests.items())}
+    settings = {**(store.header.get("settings") or {}), "edit_defaults": per_method}
+    store.header = {**store.header, "models": models, "settings": settings}
     store.entries, store.runs = entries, runs
     store.save()
     return store, len(added)
