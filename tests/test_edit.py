@@ -136,6 +136,9 @@ def test_balanced_gradient_matches_separate_gradients():
     l1, _, _ = _two_terms(p)
     got = balanced_gradient([(1.0, l1), (1.0, 0.0 * p.sum())], p)
     torch.testing.assert_close(got, want[0], rtol=1e-12, atol=1e-12)
+    l1, _, _ = _two_terms(p)  # nor does one with no gradient at all (a constant)
+    got = balanced_gradient([(1.0, torch.tensor(0.5, dtype=p.dtype)), (2.0, l1)], p)
+    torch.testing.assert_close(got, 2.0 * want[0], rtol=1e-12, atol=1e-12)
 
 
 def _boost_reference(lr, history, it, lr_boost, lr_max, window, horizon, stop, margin=2.0):

@@ -1207,6 +1207,9 @@ def balanced_gradient(terms, param: torch.Tensor, extra: torch.Tensor | None = N
     whose gradient is below 1e-6 of the largest one adds nothing (rather than its amplified rounding)."""
     grads = []
     for k, (_, loss) in enumerate(terms):
+        if not (isinstance(loss, torch.Tensor) and loss.requires_grad):  # e.g. a constant on an empty mesh
+            grads.append(torch.zeros_like(param))
+            continue
         last = k == len(terms) - 1 and extra is None
         g, = torch.autograd.grad(loss, param, retain_graph=not last, allow_unused=True)
         # a clone: a CUDA-graph replay of the synthesis reuses its gradient buffer in the next backward
@@ -1216,7 +1219,7 @@ def balanced_gradient(terms, param: torch.Tensor, extra: torch.Tensor | None = N
     scale = (norms * live).sum() / live.sum().clamp_min(1)  # the mean over the terms that pull at all
     coef = torch.where(live, scale / norms.clamp_min(torch.finfo(norms.dtype).tiny), torch.zeros_like(norms))
     out = sum(w * c * g for (w, _), c, g in zip(terms, coef, grads))
-    if extra is not None:
+    if extra is not None and extra.requires_grad:
         g, = torch.autograd.grad(extra, param, allow_unused=True)
         if g is not None:
             out = out + g
