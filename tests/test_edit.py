@@ -276,13 +276,16 @@ def test_tracking_is_identity_on_unchanged_shape(chair):
     assert torch.equal(drag.off_surface, torch.zeros(1))
 
 
-@pytest.mark.parametrize("method", ["drag3d", "tow3d"])
-def test_handle_distance_falls(chair, method):
+@pytest.mark.parametrize("method,iters", [("drag3d", 6), ("tow3d", 15)])
+def test_handle_distance_falls(chair, method, iters):
+    """The handle moves toward its target. ToW3D's balanced shove holds this drag (the top of the back, 0.05 up)
+    almost still at the paper's rate (0.0495 after 10 iterations on the CPU), so it is given the adaptive rate's
+    first boost (at iteration 10)."""
     s = EditSession(chair, seed=3)
     h, t = _top_handle(s)
     s.set_drag(h[None], t[None])
-    states = _run(s, config_for_method(method, max_iters=6, **FAST))
-    assert [st.iteration for st in states] == list(range(7))
+    states = _run(s, config_for_method(method, max_iters=iters, **FAST))
+    assert [st.iteration for st in states] == list(range(iters + 1))
     assert states[-1].stop_reason == "max_iters"
     d = [st.max_distance for st in states]
     assert d[0] == pytest.approx(0.05, abs=1e-6)
