@@ -99,9 +99,9 @@ class EvalSettings:
     progress: bool = True
 
     def key(self) -> dict:
-        """The settings that change an entry's numbers (a resumed run must match them). ``edit_defaults`` is a
-        digest of the engine's EditConfig defaults, so that entries from before a change of a default (not only
-        of ``--set`` overrides) are not mixed with later ones."""
+        """The settings that change an entry's numbers (a resumed run must match them). ``edit_defaults`` holds,
+        per method, a digest of the engine's EditConfig defaults as that method reads them, so that a method's
+        entries from before a change of a default (not only of ``--set`` overrides) are not mixed with later ones."""
         return {"max_iters": self.max_iters, "n_views": self.n_views, "render_resolution": self.render_resolution,
                 "surface_points": self.surface_points, "config": dict(sorted(self.config.items())),
                 "lpips": self.lpips_weights is not None,
