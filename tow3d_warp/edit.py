@@ -798,19 +798,16 @@ class EditSession:
                         planes = synth(ws_geo, self._ws_tex)
                     with self._phase("mesh"):
                         mesh = self._extract(ws_geo, planes, grad=config.semantic, band=band)
-                    shove = ws_geo.new_zeros(())
-                    terms = []
+                    terms = []  # (weight, loss) of the shove's structure and semantic terms
                     if config.structure:
                         with self._phase("structure"), torch.no_grad():
                             drag.structure = self._track_structure(drag, mesh, config)
                         with self._phase("structure"):
                             l_geo = self._structure_loss(drag, planes.geo, config)
-                        shove = shove + config.w_geo * l_geo
                         terms.append((config.w_geo, l_geo))
                         pending["structure"] = l_geo.detach()
                     if config.semantic:
                         l_sem = self._semantic_loss(drag, mesh, config, encoder)
-                        shove = shove + config.w_sem * l_sem
                         terms.append((config.w_sem, l_sem))
                         pending["semantic"] = l_sem.detach()
                     keep_loss = self._keep_loss(drag, planes.geo) if drag.keep_points is not None else None
@@ -823,6 +820,9 @@ class EditSession:
                             param.grad = grad
                             opt_shove.step()
                     else:
+                        shove = ws_geo.new_zeros(())
+                        for w, loss in terms:
+                            shove = shove + w * loss
                         if keep_loss is not None:
                             shove = shove + config.w_keep * keep_loss
                         opt_shove.zero_grad(set_to_none=True)
@@ -831,7 +831,8 @@ class EditSession:
                                 shove.backward()
                             with self._phase("optimiser"):
                                 opt_shove.step()
-                    del planes, mesh, shove
+                        del shove
+                    del planes, mesh, terms
 
                 # one host synchronisation for the losses and the latent's finiteness
                 names = list(pending)
