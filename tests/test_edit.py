@@ -79,7 +79,7 @@ def test_lattice_offsets():
 def test_config_defaults_and_methods():
     c = EditConfig()
     assert (c.lr, c.k_neighbors, c.n_views, c.stop_distance, c.method) == (2e-3, 5, 6, 1e-3, "tow3d")
-    assert c.shove_balance == "norm"
+    assert (c.shove_balance, c.w_sdf) == ("norm", 1.0)
     assert config_for_method("drag3d").method == "drag3d"
     assert (config_for_method("structure-only").structure, config_for_method("structure-only").semantic) == (True, False)
     assert config_for_method("semantic-only").method == "semantic-only"
@@ -103,6 +103,8 @@ def test_config_errors():
         KeepRegion.sphere((0, 0, 0), 0.0)
     with pytest.raises(EditError, match="method 'drag3d' has structure=False, but the config says structure=True"):
         config_for_method("drag3d", structure=True)
+    with pytest.raises(EditError, match=r"^EditConfig.w_sdf must be a non-negative number, got -0.5$"):
+        EditConfig(w_sdf=-0.5)
     with pytest.raises(EditError, match=r"^EditConfig.shove_balance must be 'sum' or 'norm', got 'max'$"):
         EditConfig(shove_balance="max")
 
@@ -293,6 +295,38 @@ def test_handle_distance_falls(chair, method, iters):
     # the mesh follows: the highest vertex rises
     assert states[-1].mesh.verts[:, 1].max() > states[0].mesh.verts[:, 1].max() + 0.002
     assert states[0].losses["motion"] == 0.0 and states[1].losses["motion"] > 0.0
+
+
+def test_sdf_part_of_the_drag_step_is_adams_step_on_its_gradient(chair):
+    """The drag step's SDF part alone (w_motion 0) is Adam's first step on the gradient of
+    n mean |S(h + q + d) - sg S(h + q)|, restated here with the public SDF query (the SDF of the edited tri-planes,
+    decoded with the latent as it was): each optimised coordinate moves by lr g / (|g| + eps), and the decoder's rows
+    of the latent, held by the term, do not move at all."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    cfg = config_for_method("drag3d", max_iters=1, w_motion=0.0, w_sdf=1.0)
+    g = s.generator
+    ws0, ws_tex = s.ws
+    start = cfg.rows[0]
+    param = ws0[:, start:].clone().requires_grad_(True)
+    planes = g.synthesize(torch.cat([ws0[:, :start], param], 1), None).geo
+    h0 = s.handles[0]
+    d = (t - h0) / (t - h0).norm() * cfg.step_size
+    q = h0 + lattice_offsets(cfg.patch_radius, cfg.patch_spacing)
+    loss = (g.sdf(ws0, q + d, planes) - g.sdf(ws0, q, planes.detach())).abs().mean()
+    (grad,) = torch.autograd.grad(loss, param)
+    states = _run(s, cfg)
+    assert states[1].losses["sdf"] == pytest.approx(loss.item(), rel=1e-5)
+    assert states[1].losses["motion"] > 0.0  # measured, not optimised
+    delta = s.ws[0][:, start:] - ws0[:, start:]
+    expected = -cfg.lr * grad / (grad.abs() + 1e-8)
+    clear = grad.abs() > 1e-4 * grad.abs().max()
+    assert clear.sum() > 100
+    torch.testing.assert_close(delta[clear], expected[clear], atol=2e-6, rtol=0)
+    mlp = g.config.num_ws_geo_triplane - start
+    assert mlp > 0 and torch.equal(grad[:, mlp:], torch.zeros_like(grad[:, mlp:]))
+    assert torch.equal(delta[:, mlp:], torch.zeros_like(delta[:, mlp:]))
 
 
 def test_shove_losses_zero_at_start_and_respond(chair):

@@ -178,6 +178,11 @@ class EditConfig:
         track_patch_radius, track_patch_spacing: the tracker's descriptor: 0 (the default) compares the point
             feature (DragGAN's); r > 0 compares the features of a (2r + 1)^3 lattice of that spacing around each
             candidate with those around the initial handle (docs/METHOD.md has the measurement behind the default).
+        w_sdf: weight of the motion supervision's SDF part: the same step, |S(h + q + d) - sg S(h + q)|, for the SDF
+            S the patch's features decode to, with the decoder's rows of the latent held (the term acts through the
+            tri-planes only). The feature step alone can carry a part's features to the target while its SDF stays
+            below the surface level (a thin part thins to a ridge that the mesh no longer has); this carries the
+            surface with the handle. 0: the features only, as DragGAN and Drag3D (docs/METHOD.md has the measurement).
         snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
     Shove globally
         structure, semantic: the two modules (both off = the Drag3D baseline).
@@ -191,7 +196,7 @@ class EditConfig:
             new mesh, ``arap_iterations`` local-global ARAP steps with data weight ``data_weight``).
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
-        w_motion, w_geo, w_sem, w_keep: loss weights.
+        w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
         shove_balance: how the shove step combines L_geo and L_sem when both are on: "norm" (the default) scales
             each term's gradient to the same length before the weights apply (``balanced_gradient``), "sum" takes
             the gradient of ``w_geo L_geo + w_sem L_sem`` as the paper writes it. With the default models the
@@ -248,6 +253,7 @@ class EditConfig:
     w_geo: float = 1.0
     w_sem: float = 1.0
     w_keep: float = 20.0
+    w_sdf: float = 1.0
     shove_balance: str = "norm"
     keep: KeepRegion | None = None
     seed: int = 0
@@ -269,7 +275,8 @@ class EditConfig:
                      "search_step", "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
                      "track_patch_spacing"):
             pos(name)
-        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius"):
+        for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
+                     "w_sdf"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
@@ -730,7 +737,7 @@ class EditSession:
         synth = self._synthesis_for(config)
 
         patch = lattice_offsets(config.patch_radius, config.patch_spacing, device=dev)
-        zero = {"motion": 0.0, "keep": 0.0, "structure": 0.0, "semantic": 0.0}
+        zero = {"motion": 0.0, "sdf": 0.0, "keep": 0.0, "structure": 0.0, "semantic": 0.0}
 
         # iteration 0: the shape as it is, with the shove losses measured on it
         losses0 = dict(zero)
@@ -780,6 +787,16 @@ class EditSession:
                     loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
                     loss = config.w_motion * loss_motion
                     pending = {"motion": loss_motion.detach()}  # read back once, at the end of the iteration
+                    if config.w_sdf > 0:
+                        # the same step for the SDF the patch's features decode to, with the decoder's rows of the
+                        # latent held: through them the term would move the whole surface (docs/METHOD.md)
+                        ws_held = ws_geo_now().detach()
+                        with torch.no_grad():
+                            s_q = g.sdf_from_features(ws_held, f_q[None])[0]
+                        s_qd = g.sdf_from_features(ws_held, f_qd[None])[0]
+                        loss_sdf = (s_qd - s_q).abs().mean() * drag.handles.shape[0]
+                        loss = loss + config.w_sdf * loss_sdf
+                        pending["sdf"] = loss_sdf.detach()
                     if drag.keep_points is not None:
                         loss_keep = self._keep_loss(drag, planes_geo)
                         loss = loss + config.w_keep * loss_keep
@@ -839,7 +856,8 @@ class EditSession:
                 values = torch.stack([pending[k].double() for k in names]
                                      + [torch.isfinite(param).all().double()]).tolist()
                 losses.update(zip(names, values[:-1]))
-                losses["total"] = (config.w_motion * losses["motion"] + config.w_keep * losses["keep"]
+                losses["total"] = (config.w_motion * losses["motion"] + config.w_sdf * losses["sdf"]
+                                   + config.w_keep * losses["keep"]
                                    + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
                 if not all(math.isfinite(v) for v in losses.values()) or values[-1] != 1.0:
                     raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "

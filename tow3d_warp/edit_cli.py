@@ -324,6 +324,8 @@ def edit_main(argv) -> int:
 def _postfix(state) -> str:
     l = state.losses
     parts = [f"dist {state.max_distance:.4f}", f"motion {l['motion']:.4f}"]
+    if l.get("sdf"):
+        parts.append(f"sdf {l['sdf']:.4f}")
     if l.get("structure"):
         parts.append(f"geo {l['structure']:.4f}")
     if l.get("semantic"):
