@@ -79,7 +79,7 @@ def test_lattice_offsets():
 def test_config_defaults_and_methods():
     c = EditConfig()
     assert (c.lr, c.k_neighbors, c.n_views, c.stop_distance, c.method) == (2e-3, 5, 6, 1e-3, "tow3d")
-    assert (c.shove_balance, c.w_sdf) == ("norm", 1.0)
+    assert (c.shove_balance, c.w_sdf, c.motion_anchor) == ("norm", 1.0, 0.0)
     assert config_for_method("drag3d").method == "drag3d"
     assert (config_for_method("structure-only").structure, config_for_method("structure-only").semantic) == (True, False)
     assert config_for_method("semantic-only").method == "semantic-only"
@@ -105,6 +105,8 @@ def test_config_errors():
         config_for_method("drag3d", structure=True)
     with pytest.raises(EditError, match=r"^EditConfig.w_sdf must be a non-negative number, got -0.5$"):
         EditConfig(w_sdf=-0.5)
+    with pytest.raises(EditError, match=r"^EditConfig.motion_anchor must be a number in \[0, 1\], got 1.5$"):
+        EditConfig(motion_anchor=1.5)
     with pytest.raises(EditError, match=r"^EditConfig.shove_balance must be 'sum' or 'norm', got 'max'$"):
         EditConfig(shove_balance="max")
 
@@ -327,6 +329,51 @@ def test_sdf_part_of_the_drag_step_is_adams_step_on_its_gradient(chair):
     mlp = g.config.num_ws_geo_triplane - start
     assert mlp > 0 and torch.equal(grad[:, mlp:], torch.zeros_like(grad[:, mlp:]))
     assert torch.equal(delta[:, mlp:], torch.zeros_like(delta[:, mlp:]))
+
+
+@pytest.mark.parametrize("part", ["motion", "sdf"])
+def test_motion_anchor_blends_the_reference_patch_with_the_initial_handles(chair, part):
+    """With motion_anchor a, a drag step after the handle has moved carries (1 - a) sg F(h + q) + a F_0(h_0 + q)
+    (and the SDF part, the same blend of the SDFs) to h + q + d: after one iteration, the next run's first step
+    is Adam's first step on the gradient of that loss, restated here with the public feature and SDF queries on
+    the tracked handle, the latent after the first iteration and the drag's first shape."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    ws_first, _ = s.ws
+    g = s.generator
+    planes_first = g.synthesize(ws_first, None).geo
+    h0 = s.handles[0].clone()
+    a = 0.5
+    weights = {"w_motion": 1.0, "w_sdf": 0.0} if part == "motion" else {"w_motion": 0.0, "w_sdf": 1.0}
+    cfg = config_for_method("drag3d", max_iters=1, motion_anchor=a, **weights)
+    _run(s, cfg)
+    h1 = s.handles[0].clone()
+    assert (h1 - h0).norm() > 1e-4  # the tracked handle moved, so the two references differ
+    ws1, _ = s.ws
+    start = cfg.rows[0]
+    param = ws1[:, start:].clone().requires_grad_(True)
+    planes = g.synthesize(torch.cat([ws1[:, :start], param], 1), None).geo
+    d = (t - h1) / (t - h1).norm() * cfg.step_size
+    q = lattice_offsets(cfg.patch_radius, cfg.patch_spacing)
+    if part == "motion":
+        ref = (1 - a) * g.sample_features(planes.detach(), h1 + q)[0] + a * g.sample_features(planes_first, h0 + q)[0]
+        loss = (ref - g.sample_features(planes, h1 + q + d)[0]).abs().mean()
+        ref0 = g.sample_features(planes.detach(), h1 + q)[0]
+        loss_a0 = (ref0 - g.sample_features(planes, h1 + q + d)[0]).abs().mean()
+    else:
+        ref = (1 - a) * g.sdf(ws1, h1 + q, planes.detach()) + a * g.sdf(ws_first, h0 + q, planes_first)
+        loss = (g.sdf(ws1, h1 + q + d, planes) - ref).abs().mean()
+        loss_a0 = (g.sdf(ws1, h1 + q + d, planes) - g.sdf(ws1, h1 + q, planes.detach())).abs().mean()
+    assert abs(loss.item() - loss_a0.item()) > 1e-3 * loss.item()  # the anchor changes the loss
+    (grad,) = torch.autograd.grad(loss, param)
+    states = _run(s, cfg)
+    assert states[1].losses[part] == pytest.approx(loss.item(), rel=1e-5)
+    delta = s.ws[0][:, start:] - ws1[:, start:]
+    expected = -cfg.lr * grad / (grad.abs() + 1e-8)
+    clear = grad.abs() > 1e-4 * grad.abs().max()
+    assert clear.sum() > 100
+    torch.testing.assert_close(delta[clear], expected[clear], atol=2e-6, rtol=0)
 
 
 def test_shove_losses_zero_at_start_and_respond(chair):

@@ -183,6 +183,13 @@ class EditConfig:
             tri-planes only). The feature step alone can carry a part's features to the target while its SDF stays
             below the surface level (a thin part thins to a ridge that the mesh no longer has); this carries the
             surface with the handle. 0: the features only, as DragGAN and Drag3D (docs/METHOD.md has the measurement).
+        motion_anchor: a in [0, 1], the motion supervision's reference: the patch's features (and their SDF) that
+            the step carries to ``h + q + d`` are ``(1 - a) sg F(h + q) + a F_0(h_0 + q)``, blending the current
+            handle's patch (a = 0, DragGAN's) with the drag's initial handle's patch on the first shape (a = 1, a
+            fixed template as in FreeDrag). With a = 0 each step carries whatever the features at the tracked
+            handle have become, so they drift from the handle's initial feature, the one the tracker looks for,
+            and the tracker loses the part; the anchor keeps the carried patch close to it (docs/METHOD.md has the
+            measurement).
         snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
     Shove globally
         structure, semantic: the two modules (both off = the Drag3D baseline).
@@ -254,6 +261,7 @@ class EditConfig:
     w_sem: float = 1.0
     w_keep: float = 20.0
     w_sdf: float = 1.0
+    motion_anchor: float = 0.0
     shove_balance: str = "norm"
     keep: KeepRegion | None = None
     seed: int = 0
@@ -287,6 +295,9 @@ class EditConfig:
         if (not isinstance(self.lr_boost, (int, float)) or isinstance(self.lr_boost, bool)
                 or not math.isfinite(self.lr_boost) or self.lr_boost < 1):
             raise EditError(f"EditConfig.lr_boost must be a number >= 1 (1: a fixed rate), got {self.lr_boost!r}")
+        if (not isinstance(self.motion_anchor, (int, float)) or isinstance(self.motion_anchor, bool)
+                or not 0.0 <= self.motion_anchor <= 1.0):
+            raise EditError(f"EditConfig.motion_anchor must be a number in [0, 1], got {self.motion_anchor!r}")
         if self.shove_balance not in ("sum", "norm"):
             raise EditError(f"EditConfig.shove_balance must be 'sum' or 'norm', got {self.shove_balance!r}")
         if self.search_step > self.search_radius:
@@ -784,7 +795,13 @@ class EditSession:
                     qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
                     f_q = g.sample_features(planes_geo, q)[0].detach()
                     f_qd = g.sample_features(planes_geo, qd)[0]
-                    loss_motion = (f_q - f_qd).abs().mean() * drag.handles.shape[0]
+                    anchor = config.motion_anchor
+                    if anchor > 0:  # the reference patch blended with the initial handle's (docs/METHOD.md)
+                        f0_q, s0_q = self._anchor_patch(drag, patch, config)
+                        f_ref = (1.0 - anchor) * f_q + anchor * f0_q
+                    else:
+                        f_ref = f_q
+                    loss_motion = (f_ref - f_qd).abs().mean() * drag.handles.shape[0]
                     loss = config.w_motion * loss_motion
                     pending = {"motion": loss_motion.detach()}  # read back once, at the end of the iteration
                     if config.w_sdf > 0:
@@ -793,6 +810,8 @@ class EditSession:
                         ws_held = ws_geo_now().detach()
                         with torch.no_grad():
                             s_q = g.sdf_from_features(ws_held, f_q[None])[0]
+                            if anchor > 0:
+                                s_q = (1.0 - anchor) * s_q + anchor * s0_q
                         s_qd = g.sdf_from_features(ws_held, f_qd[None])[0]
                         loss_sdf = (s_qd - s_q).abs().mean() * drag.handles.shape[0]
                         loss = loss + config.w_sdf * loss_sdf
@@ -1037,6 +1056,19 @@ class EditSession:
             mv, mf = marching_tets(g.tet_verts, tets, sdf, deform)
             rgb = g.rgb(self._ws_tex, mv, planes.tex)[0] if mv.shape[0] else mv.new_zeros(0, 3)
         return GeneratedMesh(mv, mf, rgb)
+
+    def _anchor_patch(self, drag: _Drag, patch: torch.Tensor, config: EditConfig):
+        """The motion patch around the drag's initial handles on its first shape: features (n P, C) and the SDF
+        they decode to (n P, 1), with the first shape's latent; computed once per drag and patch."""
+        key = ("anchor", config.patch_radius, config.patch_spacing)
+        if drag.setup.get("anchor") != key:
+            g = self.generator
+            with torch.no_grad():
+                q0 = (drag.handles0[:, None, :] + patch[None]).reshape(-1, 3)
+                f0 = g.sample_features(drag.planes0, q0)[0]
+                drag.setup["anchor_patch"] = (f0, g.sdf_from_features(drag.ws_geo0, f0[None])[0])
+            drag.setup["anchor"] = key
+        return drag.setup["anchor_patch"]
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
         f = self.generator.sample_features(planes_geo, drag.keep_points)[0]
