@@ -79,7 +79,7 @@ def test_lattice_offsets():
 def test_config_defaults_and_methods():
     c = EditConfig()
     assert (c.lr, c.k_neighbors, c.n_views, c.stop_distance, c.method) == (2e-3, 5, 6, 1e-3, "tow3d")
-    assert (c.shove_balance, c.w_sdf, c.motion_anchor) == ("norm", 1.0, 0.0)
+    assert (c.shove_balance, c.w_sdf, c.motion_anchor) == ("norm", 1.0, 0.5)
     assert config_for_method("drag3d").method == "drag3d"
     assert (config_for_method("structure-only").structure, config_for_method("structure-only").semantic) == (True, False)
     assert config_for_method("semantic-only").method == "semantic-only"

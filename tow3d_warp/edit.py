@@ -188,8 +188,8 @@ class EditConfig:
             handle's patch (a = 0, DragGAN's) with the drag's initial handle's patch on the first shape (a = 1, a
             fixed template as in FreeDrag). With a = 0 each step carries whatever the features at the tracked
             handle have become, so they drift from the handle's initial feature, the one the tracker looks for,
-            and the tracker loses the part; the anchor keeps the carried patch close to it (docs/METHOD.md has the
-            measurement).
+            and the tracker loses the part; the anchor keeps the carried patch close to it. The default 0.5 finished
+            28 of the 30 tune tasks in Drag3D and ToW3D alike, against 22 with 0 (docs/METHOD.md has the measurement).
         snap_tolerance: handles farther than this from the mesh are rejected (they are snapped otherwise).
     Shove globally
         structure, semantic: the two modules (both off = the Drag3D baseline).
@@ -261,7 +261,7 @@ class EditConfig:
     w_sem: float = 1.0
     w_keep: float = 20.0
     w_sdf: float = 1.0
-    motion_anchor: float = 0.0
+    motion_anchor: float = 0.5
     shove_balance: str = "norm"
     keep: KeepRegion | None = None
     seed: int = 0
