@@ -105,6 +105,8 @@ def test_config_errors():
         config_for_method("drag3d", structure=True)
     with pytest.raises(EditError, match=r"^EditConfig.w_sdf must be a non-negative number, got -0.5$"):
         EditConfig(w_sdf=-0.5)
+    with pytest.raises(EditError, match=r"^EditConfig.step_min must be a non-negative number, got -0.001$"):
+        EditConfig(step_min=-0.001)
     with pytest.raises(EditError, match=r"^EditConfig.motion_anchor must be a number in \[0, 1\], got 1.5$"):
         EditConfig(motion_anchor=1.5)
     with pytest.raises(EditError, match=r"^EditConfig.shove_balance must be 'sum' or 'norm', got 'max'$"):
@@ -329,6 +331,47 @@ def test_sdf_part_of_the_drag_step_is_adams_step_on_its_gradient(chair):
     mlp = g.config.num_ws_geo_triplane - start
     assert mlp > 0 and torch.equal(grad[:, mlp:], torch.zeros_like(grad[:, mlp:]))
     assert torch.equal(delta[:, mlp:], torch.zeros_like(delta[:, mlp:]))
+
+
+def test_step_min_keeps_the_drag_step_long_near_the_target_and_holds_a_reached_handle(chair):
+    """Close to its target the motion step d is step_min long (not shortened to the remaining distance), while a
+    handle already within the stop distance gets the fully shortened step: the first iteration is Adam's first step
+    on the gradient of n mean |sg F(h + q) - F(h + q + d)| with those steps, restated with the public feature
+    query (and differs from the loss with both steps shortened)."""
+    s = EditSession(chair, seed=3)
+    v = s.mesh.verts
+    top, low = v[v[:, 1].argmax()], v[v[:, 1].argmin()]
+    up = torch.tensor([0.0, 1.0, 0.0])
+    s.set_drag(torch.stack([top, low]), torch.stack([top + 0.003 * up, low + 0.0005 * up]))
+    cfg = config_for_method("drag3d", max_iters=1, w_sdf=0.0)
+    assert cfg.step_min == 0.005 and cfg.stop_distance == 1e-3
+    g = s.generator
+    ws0, _ = s.ws
+    start = cfg.rows[0]
+    param = ws0[:, start:].clone().requires_grad_(True)
+    planes = g.synthesize(torch.cat([ws0[:, :start], param], 1), None).geo
+    h = s.handles.clone()
+    u = (s.targets - h) / (s.targets - h).norm(dim=1, keepdim=True)
+    dist = (s.targets - h).norm(dim=1)
+    assert 0.0025 < float(dist[0]) < 0.0035 and float(dist[1]) < 1e-3
+    q = lattice_offsets(cfg.patch_radius, cfg.patch_spacing)
+
+    def loss_for(steps):
+        qq = (h[:, None, :] + q[None]).reshape(-1, 3)
+        qd = (h[:, None, :] + q[None] + (u * steps[:, None])[:, None, :]).reshape(-1, 3)
+        return (g.sample_features(planes.detach(), qq)[0] - g.sample_features(planes, qd)[0]).abs().mean() * 2
+
+    loss = loss_for(torch.stack([torch.tensor(0.005), dist[1]]))
+    shortened = loss_for(dist)
+    assert abs(loss.item() - shortened.item()) > 1e-3 * loss.item()  # the floor changes the step
+    (grad,) = torch.autograd.grad(loss, param)
+    states = _run(s, cfg)
+    assert states[1].losses["motion"] == pytest.approx(loss.item(), rel=1e-5)
+    delta = s.ws[0][:, start:] - ws0[:, start:]
+    expected = -cfg.lr * grad / (grad.abs() + 1e-8)
+    clear = grad.abs() > 1e-4 * grad.abs().max()
+    assert clear.sum() > 100
+    torch.testing.assert_close(delta[clear], expected[clear], atol=2e-6, rtol=0)
 
 
 @pytest.mark.parametrize("part", ["motion", "sdf"])

@@ -166,7 +166,11 @@ class EditConfig:
         max_iters: iteration limit of one run.
         stop_distance: the run stops once every tracked handle is this close to its target (paper: 1e-3).
     Drag locally
-        step_size: length of the motion-supervision step d_i (shortened to the remaining distance).
+        step_size, step_min: length of the motion-supervision step d_i: ``step_size``, shortened to the
+            remaining distance but not below ``step_min`` (at most ``step_size``; 0 shortens it all the way) while the
+            handle is farther than ``stop_distance`` from its target. Close
+            to the target a fully shortened step pulls too weakly against the shove, and ToW3D's drag stalls a
+            few 1e-3 short (docs/METHOD.md has the measurement).
         patch_radius, patch_spacing: the (2 r1 + 1)^3 lattice around each handle (r1, spacing).
         search_radius, search_step: the tracking window r2 and its coarse lattice step (refined 4x finer).
         surface_band: tracking candidates must have |sdf| <= this (on or near the current surface).
@@ -232,6 +236,7 @@ class EditConfig:
     max_iters: int = 200
     stop_distance: float = 1e-3
     step_size: float = 0.01
+    step_min: float = 0.005
     patch_radius: int = 2
     patch_spacing: float = 0.004
     search_radius: float = 0.03
@@ -284,7 +289,7 @@ class EditConfig:
                      "track_patch_spacing"):
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "w_sdf"):
+                     "w_sdf", "step_min"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
@@ -789,7 +794,12 @@ class EditSession:
                 planes_next = None
                 remaining = drag.targets - drag.handles
                 dist = remaining.norm(dim=1, keepdim=True)
-                d = remaining / dist.clamp_min(1e-12) * torch.minimum(dist, torch.full_like(dist, config.step_size))
+                step = torch.minimum(dist, torch.full_like(dist, config.step_size))
+                if config.step_min > 0:  # not shorter than step_min near the target (docs/METHOD.md), except for
+                    # a handle already within the stop distance, which is held where it is
+                    floor = step.clamp_min(min(config.step_min, config.step_size))
+                    step = torch.where(dist > config.stop_distance, floor, step)
+                d = remaining / dist.clamp_min(1e-12) * step
                 with self._phase("motion"):
                     q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
                     qd = (drag.handles[:, None, :] + patch[None] + d[:, None, :]).reshape(-1, 3)
