@@ -167,10 +167,10 @@ class EditConfig:
         stop_distance: the run stops once every tracked handle is this close to its target (paper: 1e-3).
     Drag locally
         step_size, step_min: length of the motion-supervision step d_i: ``step_size``, shortened to the
-            remaining distance but not below ``step_min`` (at most ``step_size``; 0 shortens it all the way) while the
-            handle is farther than ``stop_distance`` from its target. Close
-            to the target a fully shortened step pulls too weakly against the shove, and ToW3D's drag stalls a
-            few 1e-3 short (docs/METHOD.md has the measurement).
+            remaining distance but not below ``step_min`` (at most ``step_size``; 0 shortens it all the way) while
+            the handle is farther than ``stop_distance`` from its target. Close to the target a fully shortened step
+            pulls too weakly against the shove, and ToW3D's drag stalls a few 1e-3 short (docs/METHOD.md has the
+            measurement).
         patch_radius, patch_spacing: the (2 r1 + 1)^3 lattice around each handle (r1, spacing).
         search_radius, search_step: the tracking window r2 and its coarse lattice step (refined 4x finer).
         surface_band: tracking candidates must have |sdf| <= this (on or near the current surface).
@@ -794,11 +794,11 @@ class EditSession:
                 planes_next = None
                 remaining = drag.targets - drag.handles
                 dist = remaining.norm(dim=1, keepdim=True)
-                step = torch.minimum(dist, torch.full_like(dist, config.step_size))
-                if config.step_min > 0:  # not shorter than step_min near the target (docs/METHOD.md), except for
-                    # a handle already within the stop distance, which is held where it is
-                    floor = step.clamp_min(min(config.step_min, config.step_size))
-                    step = torch.where(dist > config.stop_distance, floor, step)
+                # not shorter than step_min near the target (docs/METHOD.md), except for a handle already within the
+                # stop distance, which is held where it is
+                step = dist.clamp(max=config.step_size)
+                floor = step.clamp_min(min(config.step_min, config.step_size))
+                step = torch.where(dist > config.stop_distance, floor, step)
                 d = remaining / dist.clamp_min(1e-12) * step
                 with self._phase("motion"):
                     q = (drag.handles[:, None, :] + patch[None]).reshape(-1, 3)
