@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,7 +16,8 @@ from tow3d_warp.edit import EditConfig
 from tow3d_warp.edit_cli import check_task, load_task
 from tow3d_warp.evaluation import metrics_image as mi
 from tow3d_warp.evaluation.cli import eval_main
-from tow3d_warp.evaluation.suite import BOUND, PARTS, SIZES, find_parts, load_suite
+from tow3d_warp.data.procedural import handle_points, params_from_dict
+from tow3d_warp.evaluation.suite import BOUND, GT_MAX_SNAP, PARTS, SIZES, find_parts, load_suite
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -152,11 +154,23 @@ def test_default_suite_contents(suite):
     for t in suite.tasks:
         task = load_task(t.path)  # exactly what `tow3d edit --task` reads
         assert check_task(task) == task and task["id"] == t.id and "method" not in task
-        assert len(task["handles"]) == len(task["targets"]) in (1, 2)
+        assert len(task["handles"]) == len(task["targets"]) in (1, 2, 3)
         assert all(abs(x) <= BOUND for p in task["targets"] for x in p)
         if t.kind == "drag":
+            assert len(task["handles"]) in (1, 2)
             d = [float(np.linalg.norm(np.subtract(q, p))) for p, q in zip(task["handles"], task["targets"])]
             assert d == pytest.approx([SIZES[t.size]] * len(d), abs=2e-5)
+        else:
+            # one handle on every part the parameter moves, each target its handle plus that point's true motion
+            g = t.ground_truth
+            src = params_from_dict(t.category, g["source"]["params"])
+            new = params_from_dict(t.category, g["edited"]["params"])
+            h_true, t_true = handle_points(t.category, src, g["param"]), handle_points(t.category, new, g["param"])
+            assert len(task["handles"]) == len(h_true) and t.n_handles == len(h_true)
+            np.testing.assert_allclose(g["handles_true"], h_true, atol=6e-6)
+            np.testing.assert_allclose(np.subtract(task["targets"], task["handles"]), np.subtract(t_true, h_true),
+                                       atol=1.2e-5)
+            assert np.linalg.norm(np.subtract(task["handles"], h_true), axis=1).max() <= GT_MAX_SNAP
     for cat in ("chair", "table", "car"):
         by = lambda split, kind, cat=cat: [t for t in suite.tasks if t.category == cat and t.split == split
                                            and t.kind == kind]
@@ -732,3 +746,24 @@ def test_difference_plot_puts_better_tasks_right_of_the_line(tmp_path):
     assert count(chair, np.s_[half:, 190:zero_x - 1]) > 20 and count(chair, np.s_[half:, zero_x + 2:]) == 0
     assert count(CATEGORY_COLORS["car"], np.s_[70:half, zero_x + 2:]) > 0 and count(CATEGORY_COLORS["car"], bottom) == 0
     assert count(CATEGORY_COLORS["table"], bottom) > 0
+
+
+def test_gt_drag_handles_every_moving_part():
+    """A ground-truth drag has a handle on each part the parameter moves, snapped onto the given mesh, each target
+    that handle plus its point's true displacement (a narrower table top: both side edges move inwards)."""
+    from tow3d_warp.data.procedural import make_shape
+    from tow3d_warp.evaluation.suite import gt_drag
+    from tow3d_warp.geometry import closest_points_on_mesh
+
+    shape = make_shape("table", 2)
+    edit = shape.edit("top_width", shape.params.top_width - 0.1)
+    tm = shape.mesh(resolution=48)
+    mesh = SimpleNamespace(verts=torch.tensor(tm.vertices, dtype=torch.float32), faces=torch.tensor(tm.faces))
+    handles, targets, snap = gt_drag(mesh, shape, edit)
+    h_true = np.array(handle_points("table", shape.params, "top_width"))
+    assert len(handles) == len(targets) == len(snap) == 2
+    _, d, _ = closest_points_on_mesh(torch.tensor(handles), mesh.verts, mesh.faces)
+    assert float(d.max()) < 1e-5  # on the mesh, up to the 5-decimal rounding
+    np.testing.assert_allclose(snap, np.linalg.norm(np.subtract(handles, h_true), axis=1), atol=1e-5)
+    assert max(snap) < 0.02
+    np.testing.assert_allclose(np.subtract(targets, handles), [[-0.05, 0, 0], [0.05, 0, 0]], atol=1.2e-5)

@@ -23,6 +23,7 @@ from tow3d_warp.data.procedural import (
     edit_range,
     edit_shape,
     handle_point,
+    handle_points,
     make_shape,
     params_from_dict,
     sample_edit,
@@ -394,6 +395,12 @@ def test_every_editable_parameter_handle_on_surface(category):
                 assert abs(float(shape.sdf(torch.tensor([e.handle])))) < 2e-3
                 assert abs(float(e.edited.sdf(torch.tensor([e.target])))) < 2e-3
                 assert e.target == handle_point(category, e.edited.params, name)
+                # every point of the parameter's handle set: the main handle first, all on the surface before
+                # and after the edit
+                hs, ts = handle_points(category, shape.params, name), handle_points(category, e.edited.params, name)
+                assert hs[0] == e.handle and ts[0] == e.target and len(hs) == len(ts)
+                assert shape.sdf(torch.tensor(hs)).abs().max() < 2e-3
+                assert e.edited.sdf(torch.tensor(ts)).abs().max() < 2e-3
         e1, e2 = sample_edit(shape, 9), sample_edit(shape, 9)
         assert e1.name == e2.name and e1.new_value == e2.new_value and e1.name in EDITABLE[category]
         json.dumps(e1.to_dict())
@@ -413,6 +420,35 @@ def test_edit_predictions_per_family():
     np.testing.assert_allclose(np.subtract(e.target, e.handle), [0, 0.02, 0], atol=1e-12)
     e = car.edit("length", car.params.length - 0.06)
     np.testing.assert_allclose(np.subtract(e.target, e.handle), [0, 0, -0.03], atol=1e-12)
+
+
+def test_handle_points_say_the_whole_edit():
+    """handle_points: a point on every part a parameter moves, each moving as that part does."""
+    def motion(category, shape, name, value):
+        e = shape.edit(name, value)
+        return np.subtract(handle_points(category, e.edited.params, name), handle_points(category, shape.params, name))
+
+    chair = make_shape("chair", 2)
+    # longer legs lift the seat front and the back top alike
+    np.testing.assert_allclose(motion("chair", chair, "leg_length", chair.params.leg_length - 0.04),
+                               [[0, -0.04, 0]] * 2, atol=1e-12)
+    np.testing.assert_allclose(motion("chair", chair, "seat_width", chair.params.seat_width + 0.02),
+                               [[0.01, 0, 0], [-0.01, 0, 0]], atol=1e-12)
+    assert len(handle_points("chair", chair.params, "back_height")) == 1
+    table = make_shape("table", 2)
+    # a narrower top: both side edges move in; a higher table: its top centre and both side edges move up
+    np.testing.assert_allclose(motion("table", table, "top_width", table.params.top_width - 0.1),
+                               [[-0.05, 0, 0], [0.05, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(motion("table", table, "height", table.params.height + 0.05),
+                               [[0, 0.05, 0]] * 3, atol=1e-12)
+    car = make_shape("car", 2)
+    np.testing.assert_allclose(motion("car", car, "length", car.params.length - 0.06),
+                               [[0, 0, -0.03], [0, 0, 0.03]], atol=1e-12)
+    np.testing.assert_allclose(motion("car", car, "body_height", car.params.body_height + 0.01),
+                               [[0, 0.01, 0]] * 2, atol=1e-12)
+    with pytest.raises(ValueError, match="'legs' is not an editable chair parameter; choose from back_height, "
+                                         "leg_length, seat_width, back_tilt"):
+        handle_points("chair", chair.params, "legs")
 
 
 # ----------------------------------------------------------------------------------------------------------------

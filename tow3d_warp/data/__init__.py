@@ -73,6 +73,7 @@ _EXPORTS = {
         "params_from_dict",
         "make_shape",
         "handle_point",
+        "handle_points",
         "edit_range",
         "edit_shape",
         "sample_edit",

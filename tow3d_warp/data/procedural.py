@@ -916,6 +916,17 @@ def _chair_handles(p: ChairParams) -> dict:
     }
 
 
+def _chair_handle_sets(p: ChairParams) -> dict:
+    h = _chair_handles(p)
+    y_mid = FLOOR["chair"] + p.leg_length + p.seat_thickness / 2
+    return {
+        "back_height": [h["back_height"]],
+        "back_tilt": [h["back_tilt"]],
+        "leg_length": [h["leg_length"], h["back_height"]],
+        "seat_width": [h["seat_width"], np.array([-p.seat_width / 2, y_mid, 0.0])],
+    }
+
+
 def _chair_consistent(p: ChairParams) -> bool:
     x0 = p.seat_width / 2 - p.leg_inset - p.leg_thickness / 2
     z0 = p.seat_depth / 2 - p.leg_inset - p.leg_thickness / 2
@@ -985,6 +996,15 @@ def _table_handles(p: TableParams) -> dict:
     return {
         "top_width": np.array([p.top_width / 2, y_tt - p.top_thickness / 2, 0.0]),
         "height": np.array([0.0, y_tt, 0.0]),
+    }
+
+
+def _table_handle_sets(p: TableParams) -> dict:
+    h = _table_handles(p)
+    y_side = FLOOR["table"] + p.height - p.top_thickness / 2
+    return {
+        "top_width": [h["top_width"], np.array([-p.top_width / 2, y_side, 0.0])],
+        "height": [h["height"], np.array([p.top_width / 2, y_side, 0.0]), np.array([-p.top_width / 2, y_side, 0.0])],
     }
 
 
@@ -1090,6 +1110,17 @@ def _car_handles(p: CarParams) -> dict:
     }
 
 
+def _car_handle_sets(p: CarParams) -> dict:
+    h = _car_handles(p)
+    g, yb, yt, lb, *_ = _car_frame(p)
+    rear = np.array([0.0, yb + 0.028 if p.has_bumpers else (yb + yt) / 2, -p.length / 2])
+    return {
+        "roof_height": [h["roof_height"]],
+        "length": [h["length"], rear],
+        "body_height": [h["body_height"], h["roof_height"]],
+    }
+
+
 def _car_consistent(p: CarParams) -> bool:
     g, yb, yt, lb, z_cr, z_cf, zr0, zf0, s_f, s_r = _car_frame(p)
     wr = p.wheel_radius
@@ -1107,6 +1138,7 @@ def _car_consistent(p: CarParams) -> bool:
 
 _BUILDERS = {"chair": _chair_parts, "table": _table_parts, "car": _car_parts}
 _HANDLES = {"chair": _chair_handles, "table": _table_handles, "car": _car_handles}
+_HANDLE_SETS = {"chair": _chair_handle_sets, "table": _table_handle_sets, "car": _car_handle_sets}
 _CONSISTENT = {"chair": _chair_consistent, "table": _table_consistent, "car": _car_consistent}
 
 
@@ -1386,6 +1418,15 @@ def handle_point(category: str, params, name: str) -> tuple:
     chair back), as a function of ``params``: evaluated with changed parameters it gives the edit's target."""
     _check_editable(category, name)
     return tuple(float(x) for x in _HANDLES[category](params)[name])
+
+
+def handle_points(category: str, params, name: str) -> list[tuple]:
+    """Surface points on every part that editable parameter ``name`` moves, :func:`handle_point` first, e.g. both
+    side edges of a table top for ``top_width`` (the top widens both ways) or the seat front and the back top for
+    a chair's ``leg_length`` (everything above the legs rises). Evaluated with the changed parameters they give the
+    targets: the handles a point-drag needs to say the whole edit, where one handle would leave it ambiguous."""
+    _check_editable(category, name)
+    return [tuple(float(x) for x in q) for q in _HANDLE_SETS[category](params)[name]]
 
 
 def edit_range(shape: ProceduralShape, name: str, steps: int = 64) -> tuple[float, float]:

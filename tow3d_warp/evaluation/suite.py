@@ -21,8 +21,12 @@ back half), so they lie on the mesh (distance 0 up to the 5-decimal rounding of 
 :data:`SIZES` displacements along a part's directions (the first direction, in the task's rotation of the list,
 that keeps the target inside [-0.49, 0.49]^3). Ground-truth tasks: a procedural shape (tow3d_warp.data.procedural)
 and a one-parameter edit of it (:data:`GT_SPECS`), both inverted into the generator with
-:func:`tow3d_warp.fit.fit_latent`; the drag handle is the parameter's handle point snapped onto the fitted mesh,
-its target that point plus the parameter's true displacement. The rules are also written into the manifest.
+:func:`tow3d_warp.fit.fit_latent`; the drag has a handle on every part the parameter moves
+(:func:`~tow3d_warp.data.procedural.handle_points`: both side edges of a table top for its width, the seat front
+and the back top for a chair's leg length), each snapped onto the fitted mesh, each target its handle plus that
+point's true displacement. One handle alone would not say such an edit: dragging one edge of a table top widens it
+to one side, while the intended shape widens both ways (suite version 1 had that one handle only). The rules are
+also written into the manifest.
 
 A model change invalidates a suite (handles no longer on the mesh, latents fitted to another generator): the
 manifest records each model file's sha256, tests check that every handle is within the engine's snap tolerance
@@ -68,7 +72,7 @@ SUITES_DIR = Path(__file__).resolve().parent / "suites"
 SUITE_FORMAT = "tow3d-eval-suite"
 SUITE_FORMAT_VERSION = 1
 #: version of the default suite's rules; bump when the rules (not just the models) change
-SUITE_VERSION = 1
+SUITE_VERSION = 2
 CATEGORIES = ("chair", "table", "car")
 SPLITS = ("tune", "heldout")
 KINDS = ("drag", "ground-truth")
@@ -471,12 +475,26 @@ def _gt_value(shape, name: str) -> tuple[float, float]:
     return float(value), float(np.linalg.norm(h2 - h0))
 
 
+def gt_drag(mesh, shape, edit) -> tuple[list, list, list[float]]:
+    """(handles, targets, snap distances) of a ground-truth drag on ``mesh`` (the original's fitted mesh): the points
+    :func:`~tow3d_warp.data.procedural.handle_points` gives for the edited parameter (every part it moves), each
+    snapped onto ``mesh``; each target is its snapped handle plus that point's true displacement, kept in the box."""
+    from ..data.procedural import handle_points
+    from ..geometry import closest_points_on_mesh
+
+    h_true = np.array(handle_points(shape.category, shape.params, edit.name), dtype=np.float64)
+    t_true = np.array(handle_points(shape.category, edit.edited.params, edit.name), dtype=np.float64)
+    snapped, dist, _ = closest_points_on_mesh(torch.tensor(h_true, dtype=torch.float32), mesh.verts, mesh.faces)
+    h = snapped.double().cpu().numpy()
+    t = np.clip(h + (t_true - h_true), -BOUND, BOUND)
+    return [_r(q) for q in h], [_r(q) for q in t], [float(d) for d in dist]
+
+
 def _build_gt_task(model, category: str, split: str, param: str, seed_start: int, *, fit_steps: int, log,
                    used: set) -> tuple[dict, dict, dict]:
     """(task dict, manifest ground_truth record, latent dict) of one ground-truth task."""
-    from ..data.procedural import edit_shape, make_shape
+    from ..data.procedural import edit_shape, handle_points, make_shape
     from ..fit import fit_latent, target_sdf_loss
-    from ..geometry import closest_points_on_mesh
 
     trained = set(model.shape_names)
     tried = []
@@ -496,29 +514,28 @@ def _build_gt_task(model, category: str, split: str, param: str, seed_start: int
         log(f"  fit {category} seed {seed} ({param} {edit.old_value:.4f} -> {edit.new_value:.4f}, "
             f"handle moves {disp:.4f})")
         fit0 = fit_latent(model, shape, steps=fit_steps, seed=0)
-        mesh0 = fit0.mesh(model)
-        handle = torch.tensor([edit.handle], dtype=torch.float32)
-        snapped, dist, _ = closest_points_on_mesh(handle, mesh0.verts, mesh0.faces)
-        if float(dist[0]) > GT_MAX_SNAP:
-            tried.append({"seed": seed, "rejected": f"the fitted mesh is {float(dist[0]):.4f} from the handle "
+        handles, targets, snap = gt_drag(fit0.mesh(model), shape, edit)
+        if max(snap) > GT_MAX_SNAP:
+            i = int(np.argmax(snap))
+            tried.append({"seed": seed, "rejected": f"the fitted mesh is {snap[i]:.4f} from handle point {i + 1} "
                                                     f"(more than {GT_MAX_SNAP})"})
             log(f"    rejected: {tried[-1]['rejected']}")
             seed += 1
             continue
         fit1 = fit_latent(model, edit.edited, steps=fit_steps, seed=0, init=(fit0.ws_geo, fit0.ws_tex))
-        delta = np.array(edit.target) - np.array(edit.handle)
-        h = snapped[0].double().numpy()
-        t = np.clip(h + delta, -BOUND, BOUND)
         used.add((category, seed))
         task = {
             "name": f"{category} procedural seed {seed}: {param.replace('_', ' ')} {edit.old_value:.3f} -> "
                     f"{edit.new_value:.3f} (ground truth)",
-            "category": category, "handles": [_r(h)], "targets": [_r(t)], "displacement": round(disp, 5),
+            "category": category, "handles": handles, "targets": targets, "displacement": round(disp, 5),
             "tags": ["ground-truth", split, param],
         }
         gt = {
             "param": param, "procedural_seed": seed, "old_value": edit.old_value, "new_value": edit.new_value,
-            "handle_true": _r(edit.handle), "target_true": _r(edit.target), "snap_distance": round(float(dist[0]), 6),
+            "handle_true": _r(edit.handle), "target_true": _r(edit.target),
+            "handles_true": [_r(q) for q in handle_points(category, shape.params, param)],
+            "targets_true": [_r(q) for q in handle_points(category, edit.edited.params, param)],
+            "snap_distance": [round(d, 6) for d in snap],
             "source": edit.source.to_dict(), "edited": edit.edited.to_dict(),
             "fit": {"steps": fit_steps, "seed": 0, "mode": fit0.mode, "intended_init": "the original's fit",
                     "sdf_loss_original": target_sdf_loss(model, fit0.ws_geo, shape),
@@ -549,11 +566,13 @@ def _rules() -> dict:
         "ground_truth": (f"per category {json.dumps(GT_SPECS)}; procedural seeds from {GT_SEED_START}[split] + 100 k "
                          f"upwards for the k-th task (k = 1, 2, ...) of a split, "
                          f"skipping the model's training shapes and seeds whose fitted mesh is more than "
-                         f"{GT_MAX_SNAP} from the parameter's handle point; the parameter moves so that its handle "
-                         f"point moves ~{GT_DISPLACEMENT} (up if the edit range allows, else down); fit_latent "
-                         f"(w+, {GT_FIT_STEPS} steps, seed 0) of the original from the mean latent and of the "
-                         f"intended shape from the original's fit; drag handle = the handle point snapped onto the "
-                         f"original's fitted mesh, target = that point + the true displacement"),
+                         f"{GT_MAX_SNAP} from one of the parameter's handle points (procedural.handle_points: "
+                         f"one on every part the parameter moves, e.g. both side edges of a table top for its "
+                         f"width); the parameter moves so that its first handle point moves ~{GT_DISPLACEMENT} (up "
+                         f"if the edit range allows, else down); fit_latent (w+, {GT_FIT_STEPS} steps, seed 0) of "
+                         f"the original from the mean latent and of the intended shape from the original's fit; "
+                         f"drag handles = the handle points snapped onto the original's fitted mesh, each target = "
+                         f"its handle + that point's true displacement (suite version 1 had the first handle only)"),
     }
 
 
@@ -623,7 +642,7 @@ def build_default_suite(out_dir=None, *, categories=CATEGORIES, seeds=SEED_SCAN,
                 torch.save(latent, stage / "gt" / f"{tid}.pt")
                 size = min(SIZES, key=lambda k: abs(SIZES[k] - task["displacement"]))
                 entries.append({"id": tid, "file": f"tasks/{tid}.json", "split": split, "kind": "ground-truth",
-                                "category": cat, "size": size, "n_handles": 1, "latent": f"gt/{tid}.pt",
+                                "category": cat, "size": size, "n_handles": len(task["handles"]), "latent": f"gt/{tid}.pt",
                                 "ground_truth": gt})
     manifest = {
         "format": SUITE_FORMAT, "format_version": SUITE_FORMAT_VERSION, "name": out.name, "version": SUITE_VERSION,
