@@ -455,7 +455,8 @@ def test_eval_ground_truth_task(tmp_path):
     # after one step the result is still (nearly) the start: nearer the original fit than the intended one
     assert g["chamfer_to_original_fit"] < g["chamfer_to_intended_fit"] and g["closer_to_intended_fit"] is False
     assert g["chamfer_original_fit_to_intended_fit"] > 0
-    assert "### Ground-truth tasks" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "### Ground-truth tasks" in report and "| car-gt01 | *references* | 1 handle | original fit" in report
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -355,7 +355,7 @@ class _Report:
                     lines.append(f"| {t} | {_label(m)} | failed: {e.get('error', '')[:60]} |" + " |" * 6)
                     continue
                 g = e["ground_truth"]
-                base = g
+                base, n_h = g, e.get("n_handles")
                 yes = lambda v: "n/a" if v is None else ("yes" if v else "**no**")
                 lines.append("| " + " | ".join([
                     t, _label(m), "yes" if e["reached"] else "no",
@@ -364,7 +364,8 @@ class _Report:
                     _f(_x100(g["chamfer_to_intended_true"]), 3), _f(_x100(g["chamfer_to_original_true"]), 3),
                     yes(g["closer_to_intended_true"])]) + " |")
             if base is not None:
-                lines.append(f"| {t} | *references* | | original fit ↔ intended fit "
+                handles = "" if n_h is None else f"{n_h} handle{'s' * (n_h != 1)}"
+                lines.append(f"| {t} | *references* | {handles} | original fit ↔ intended fit "
                              f"{_f(_x100(base['chamfer_original_fit_to_intended_fit']), 3)} | fit error "
                              f"{_f(_x100(base['chamfer_original_fit_to_original_true']), 3)} (original), "
                              f"{_f(_x100(base['chamfer_intended_fit_to_intended_true']), 3)} (intended) | | "
@@ -786,7 +787,8 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
             L += [f"### Ground-truth tasks ({title.lower()})", "",
                   ("Chamfer-L1 x100 of the edited mesh to the intended shape (fit: the generator's fit of the "
                    "edited procedural shape; true: the procedural mesh) and to the original (its fit = the start "
-                   "of the drag; its procedural mesh). 'closer' = nearer to the intended than to the original."),
+                   "of the drag; its procedural mesh). 'closer' = nearer to the intended than to the original. "
+                   "The references row gives the task's number of handles."),
                   ""]
             L += gt + [""]
         pt = rep.paired_table(split)
