@@ -916,14 +916,16 @@ def _chair_handles(p: ChairParams) -> dict:
     }
 
 
+_MIRROR_X = np.array([-1.0, 1.0, 1.0])  # the shapes are symmetric in x
+
+
 def _chair_handle_sets(p: ChairParams) -> dict:
     h = _chair_handles(p)
-    y_mid = FLOOR["chair"] + p.leg_length + p.seat_thickness / 2
     return {
         "back_height": [h["back_height"]],
         "back_tilt": [h["back_tilt"]],
         "leg_length": [h["leg_length"], h["back_height"]],
-        "seat_width": [h["seat_width"], np.array([-p.seat_width / 2, y_mid, 0.0])],
+        "seat_width": [h["seat_width"], h["seat_width"] * _MIRROR_X],
     }
 
 
@@ -1001,11 +1003,8 @@ def _table_handles(p: TableParams) -> dict:
 
 def _table_handle_sets(p: TableParams) -> dict:
     h = _table_handles(p)
-    y_side = FLOOR["table"] + p.height - p.top_thickness / 2
-    return {
-        "top_width": [h["top_width"], np.array([-p.top_width / 2, y_side, 0.0])],
-        "height": [h["height"], np.array([p.top_width / 2, y_side, 0.0]), np.array([-p.top_width / 2, y_side, 0.0])],
-    }
+    side = h["top_width"]  # the middle of the top's +x edge
+    return {"top_width": [side, side * _MIRROR_X], "height": [h["height"], side, side * _MIRROR_X]}
 
 
 def _table_consistent(p: TableParams) -> bool:
