@@ -9,7 +9,7 @@ import torch
 import trimesh
 
 from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, balanced_gradient, boosted_lr,
-                             config_for_method)
+                             config_for_method, pace_short)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -111,6 +111,14 @@ def test_config_errors():
         EditConfig(motion_anchor=1.5)
     with pytest.raises(EditError, match=r"^EditConfig.shove_balance must be 'sum' or 'norm', got 'max'$"):
         EditConfig(shove_balance="max")
+    with pytest.raises(EditError, match=r"^EditConfig.hold_decay must be a number in \(0, 1\], got 0$"):
+        EditConfig(hold_decay=0)
+    with pytest.raises(EditError, match=r"^EditConfig.hold_radius must be a positive number, got 0.0$"):
+        EditConfig(hold_radius=0.0)
+    with pytest.raises(EditError, match=r"^EditConfig.hold_points must be a positive integer, got 0$"):
+        EditConfig(hold_points=0)
+    with pytest.raises(EditError, match=r"^EditConfig.hold_weight must be a non-negative number, got -1$"):
+        EditConfig(hold_weight=-1)
 
 
 def _two_terms(p):
@@ -179,6 +187,86 @@ def test_boosted_lr_rule():
     assert boosted_lr(1e-3, on_pace, 10, c.replace(boost_margin=7.0)) == 3e-3  # 0.18 < 7 x 0.029
     assert boosted_lr(1e-3, stalled, 10, c.replace(lr_boost=1.0)) == 1e-3
     assert boosted_lr(1e-3, [0.0009] * 11, 10, c) == 1e-3
+
+
+def test_pace_short_is_the_boost_rules_test():
+    """pace_short (the far-field hold's decay test) is true exactly where the rate rule would boost a rate below
+    its cap, whatever the rate."""
+    c = EditConfig(boost_horizon=100, boost_window=5, lr=1e-3, lr_boost=3.0, lr_max=5e-3)
+    rng = np.random.default_rng(7)
+    seen = set()
+    for _ in range(300):
+        it = int(rng.integers(1, 130))
+        hist = list(np.cumsum(rng.uniform(-0.001, 0.004, it + 1))[::-1] + 0.0005)
+        want = _boost_reference(1e-3, hist, it, 3.0, 5e-3, 5, 100, 1e-3) != 1e-3
+        assert pace_short(hist, it, c) == want
+        seen.add(want)
+    assert seen == {True, False}
+    assert pace_short([0.05] * 11, 10, c.replace(lr_boost=1.0))  # the test does not depend on the rate's settings
+
+
+def _hold_reference(session, config, ws_geo):
+    """The far-field hold recomputed from its definition: farthest-point samples of the first mesh, the distance
+    to the drag paths by dense sampling of the segments (numpy float64), the SDF through ``generator.sdf``."""
+    drag = session._drag
+    v0 = drag.mesh0.verts
+    pts = v0[farthest_point_sampling(v0, config.hold_points, start=config.seed % v0.shape[0])]
+    a, b = drag.handles0.double().numpy(), drag.targets.double().numpy()
+    t = np.linspace(0.0, 1.0, 20001)
+    seg = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    d = np.sqrt(((pts.double().numpy()[:, None, None, :] - seg[None]) ** 2).sum(-1)).min(-1).min(-1)
+    r = np.clip((d - config.hold_radius) / config.hold_radius, 0.0, 1.0)
+    offs = lattice_offsets(config.structure_patch_radius, config.structure_patch_spacing)
+    lat = (pts[:, None, :] + offs[None]).reshape(-1, 3)
+    gen = session.generator
+    with torch.no_grad():
+        s0 = gen.sdf(drag.ws_geo0, lat)[0, :, 0].reshape(pts.shape[0], -1)
+        s = gen.sdf(ws_geo, lat)[0, :, 0].reshape(pts.shape[0], -1)
+    per = (s - s0).abs().mean(1).double().numpy()
+    return float((r * per).sum() / r.sum()), r
+
+
+def test_far_field_hold_loss_against_reference(chair):
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    cfg = config_for_method("structure-only", hold_points=96, hold_radius=0.15)
+    drag = s._drag
+    with torch.no_grad():
+        planes = s.generator.synthesize(s._ws_geo, None).geo
+        assert float(s._hold_loss(drag, planes, s._ws_geo, cfg)) == 0.0  # the first shape holds itself
+        ws = s._ws_geo.clone()
+        ws[:, 4:] += 0.05 * torch.randn(ws[:, 4:].shape, generator=torch.Generator().manual_seed(2))
+        got = float(s._hold_loss(drag, s.generator.synthesize(ws, None).geo, ws, cfg))
+    want, r = _hold_reference(s, cfg, ws)
+    assert got == pytest.approx(want, rel=1e-4) and got > 1e-4
+    assert (r == 0).any() and (r == 1).any()  # the radius leaves the points near the drag out, and not all
+    # the gradient reaches the latent through the planes and the decoder rows alike
+    ws = ws.requires_grad_(True)
+    s._hold_loss(drag, s.generator.synthesize(ws, None).geo, ws, cfg).backward()
+    assert ws.grad[:, 4:12].abs().sum() > 0 and ws.grad[:, 12:].abs().sum() > 0
+
+
+def test_far_field_hold_in_a_run(chair):
+    """The hold is the structure module's: reported (and decayed) in structure-only runs, never evaluated in
+    Drag3D's; a strong hold keeps the far field nearer its first SDF than no hold."""
+    def run(method, **kw):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        states = _run(s, config_for_method(method, max_iters=8, **{**FAST, **kw}))
+        return s, states
+
+    _, states = run("drag3d", hold_weight=50.0)
+    assert all(st.losses["hold"] == 0.0 for st in states)
+    cfg = dict(hold_points=96, hold_decay=1.0, w_sem=0.0, boost_window=4)
+    held, states = run("structure-only", hold_weight=200.0, **cfg)
+    assert all(st.losses["hold"] > 0 for st in states[2:])
+    free, _ = run("structure-only", hold_weight=0.0, **cfg)
+    ref = config_for_method("structure-only", **{**FAST, **cfg})
+    far_held, _ = _hold_reference(held, ref, held._ws_geo)
+    far_free, _ = _hold_reference(free, ref, free._ws_geo)
+    assert far_held < 0.5 * far_free
 
 
 def test_adaptive_rate_in_a_run(chair):

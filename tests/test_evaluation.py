@@ -340,6 +340,11 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert all(digest(m) != both[m] for m in both)
     monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(shove_balance="sum"))
     assert [digest(m) == both[m] for m in both] == [True, True, True, False]
+    # the far-field hold is the structure module's (ToW3D and structure-only), and its fields count only when it is on
+    monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(hold_weight=50.0))
+    assert [digest(m) == both[m] for m in both] == [True, False, True, False]
+    monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(hold_radius=0.2, hold_decay=1.0))
+    assert all(digest(m) == both[m] for m in both)
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
     assert digest("drag3d") == was
 

@@ -205,6 +205,15 @@ class EditConfig:
             one and two radii (0: every structure point counts, as the paper's Eq. 5).
         arap_rounds, arap_iterations, data_weight: structure tracking = ``arap_rounds`` x (project onto the
             new mesh, ``arap_iterations`` local-global ARAP steps with data weight ``data_weight``).
+        hold_weight, hold_radius, hold_points, hold_decay: the structure module's **far-field hold** (seventeenth
+            session; beyond the paper; docs/METHOD.md has the measurement). ``hold_points`` farthest-point samples
+            of the drag's first mesh, each with the structure patch's lattice around it, keep the SDF they had on
+            the first shape: the drag step adds ``w * sum_i r_i mean_j |S(p_ij) - S_0(p_ij)| / sum_i r_i``, r_i
+            ramping from 0 within ``hold_radius`` of a drag's path to 1 at twice that, so the surface far from the
+            drag is held where it was. ``w`` starts at ``hold_weight`` and is multiplied by ``hold_decay`` at every
+            pace check of the adaptive rate (``boost_window``) that finds the drag too slow, so a drag that needs
+            the far field to give is let through. Only with ``structure`` on. Off by default (``hold_weight`` 0):
+            at 50 it keeps more of the shape and finishes fewer large drags (docs/METHOD.md has the measurement).
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -256,6 +265,10 @@ class EditConfig:
     arap_rounds: int = 1
     arap_iterations: int = 8
     data_weight: float = 1.0
+    hold_weight: float = 0.0
+    hold_radius: float = 0.1
+    hold_points: int = 512
+    hold_decay: float = 0.5
     n_views: int = 6
     view_resolution: int = 128
     view_radius: float = 1.6
@@ -286,16 +299,16 @@ class EditConfig:
 
         for name in ("lr", "lr_max", "boost_margin", "shove_lr", "step_size", "patch_spacing", "search_radius",
                      "search_step", "surface_band", "snap_tolerance", "structure_patch_spacing", "view_radius",
-                     "track_patch_spacing"):
+                     "track_patch_spacing", "hold_radius"):
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "w_sdf", "step_min"):
+                     "w_sdf", "step_min", "hold_weight"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
             pos(name, integer=True, allow_zero=True)
         for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window",
-                     "boost_horizon"):
+                     "boost_horizon", "hold_points"):
             pos(name, integer=True)
         if (not isinstance(self.lr_boost, (int, float)) or isinstance(self.lr_boost, bool)
                 or not math.isfinite(self.lr_boost) or self.lr_boost < 1):
@@ -303,6 +316,9 @@ class EditConfig:
         if (not isinstance(self.motion_anchor, (int, float)) or isinstance(self.motion_anchor, bool)
                 or not 0.0 <= self.motion_anchor <= 1.0):
             raise EditError(f"EditConfig.motion_anchor must be a number in [0, 1], got {self.motion_anchor!r}")
+        if (not isinstance(self.hold_decay, (int, float)) or isinstance(self.hold_decay, bool)
+                or not 0.0 < self.hold_decay <= 1.0):
+            raise EditError(f"EditConfig.hold_decay must be a number in (0, 1], got {self.hold_decay!r}")
         if self.shove_balance not in ("sum", "norm"):
             raise EditError(f"EditConfig.shove_balance must be 'sum' or 'norm', got {self.shove_balance!r}")
         if self.search_step > self.search_radius:
@@ -430,8 +446,9 @@ class IterationState:
     handle's gap to the surface where the tracker could not put it on it (0 otherwise; a bound on how far the
     nearest surface point is from the target, so a handle left floating where a thin part vanished cannot count as
     reached);
-    losses: {"motion", "keep", "structure", "semantic", "total"} as evaluated in this iteration (structure and
-    semantic are measured on the shape before this iteration's shove step; 0 when the module is off);
+    losses: {"motion", "sdf", "keep", "hold", "structure", "semantic", "total"} as evaluated in this iteration
+    (structure and semantic are measured on the shape before this iteration's shove step; 0 when the module is
+    off; "hold" is the far-field hold before its weight, "total" weighs it with the weight it had);
     mesh: the current GeneratedMesh (detached; None for the intermediate states of ``run(meshes=False)``);
     structure: (m, 3) tracked structure points or None;
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
@@ -753,7 +770,7 @@ class EditSession:
         synth = self._synthesis_for(config)
 
         patch = lattice_offsets(config.patch_radius, config.patch_spacing, device=dev)
-        zero = {"motion": 0.0, "sdf": 0.0, "keep": 0.0, "structure": 0.0, "semantic": 0.0}
+        zero = {"motion": 0.0, "sdf": 0.0, "keep": 0.0, "hold": 0.0, "structure": 0.0, "semantic": 0.0}
 
         # iteration 0: the shape as it is, with the shove losses measured on it
         losses0 = dict(zero)
@@ -770,6 +787,7 @@ class EditSession:
         state = self._state(drag.iterations, drag, losses0, self.mesh, t0)
         reason = self._reason(state.max_distance, config, 0)
         lr_now = config.lr
+        hold_w = float(config.hold_weight) if config.structure else 0.0
         distance_history = [state.max_distance]  # the largest handle-target distance after each iteration
         if reason is not None:
             yield dataclasses.replace(state, stop_reason=reason)
@@ -830,6 +848,11 @@ class EditSession:
                         loss_keep = self._keep_loss(drag, planes_geo)
                         loss = loss + config.w_keep * loss_keep
                         pending["keep"] = loss_keep.detach()
+                    hold_used = hold_w
+                    if hold_w > 0:  # the structure module's far-field hold (EditConfig)
+                        loss_hold = self._hold_loss(drag, planes_geo, ws_geo_now(), config)
+                        loss = loss + hold_w * loss_hold
+                        pending["hold"] = loss_hold.detach()
                 with self._phase("backward"):
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
@@ -886,7 +909,7 @@ class EditSession:
                                      + [torch.isfinite(param).all().double()]).tolist()
                 losses.update(zip(names, values[:-1]))
                 losses["total"] = (config.w_motion * losses["motion"] + config.w_sdf * losses["sdf"]
-                                   + config.w_keep * losses["keep"]
+                                   + config.w_keep * losses["keep"] + hold_used * losses["hold"]
                                    + config.w_geo * losses["structure"] + config.w_sem * losses["semantic"])
                 if not all(math.isfinite(v) for v in losses.values()) or values[-1] != 1.0:
                     raise FloatingPointError(f"the edit diverged at iteration {drag.iterations + 1} "
@@ -910,6 +933,8 @@ class EditSession:
                 lr_used = lr_now
                 distance_history.append(max_now)
                 if reason is None:
+                    if hold_w > 0 and pace_short(distance_history, it, config):
+                        hold_w *= config.hold_decay
                     lr_now = boosted_lr(lr_now, distance_history, it, config)
                     if lr_now != lr_used:
                         for group in opt.param_groups:
@@ -1079,6 +1104,34 @@ class EditSession:
                 drag.setup["anchor_patch"] = (f0, g.sdf_from_features(drag.ws_geo0, f0[None])[0])
             drag.setup["anchor"] = key
         return drag.setup["anchor_patch"]
+
+    def _hold_loss(self, drag: _Drag, planes_geo: torch.Tensor, ws_geo: torch.Tensor,
+                   config: EditConfig) -> torch.Tensor:
+        """The far-field hold (``EditConfig.hold_weight``): the ramp-weighted mean |S - S_0| over the hold lattice,
+        S decoded from ``planes_geo`` with ``ws_geo`` (gradients reach both), S_0 from the drag's first shape."""
+        g = self.generator
+        key = ("hold", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
+               config.structure_patch_spacing)
+        if drag.setup.get("hold_key") != key:
+            v0 = drag.mesh0.verts
+            idx = farthest_point_sampling(v0, min(config.hold_points, v0.shape[0]),
+                                          start=config.seed % max(1, v0.shape[0]))
+            pts = v0[idx]
+            r = _path_ramp(pts, drag.handles0, drag.targets, config.hold_radius)
+            offs = lattice_offsets(config.structure_patch_radius, config.structure_patch_spacing, device=self.device)
+            keep = r > 0  # points inside the radius weigh nothing: left out
+            pts, r = pts[keep], r[keep]
+            lattice = (pts[:, None, :] + offs[None]).reshape(-1, 3)
+            with torch.no_grad():
+                f0 = g.sample_features(drag.planes0, lattice)
+                s0 = g.sdf_from_features(drag.ws_geo0, f0)[0].reshape(pts.shape[0], offs.shape[0])
+            drag.setup["hold"] = (lattice, s0, r)
+            drag.setup["hold_key"] = key
+        lattice, s0, r = drag.setup["hold"]
+        if r.numel() == 0:
+            return planes_geo.new_zeros(())
+        s = g.sdf_from_features(ws_geo, g.sample_features(planes_geo, lattice))[0].reshape(s0.shape)
+        return (r * (s - s0).abs().mean(1)).sum() / r.sum()
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
         f = self.generator.sample_features(planes_geo, drag.keep_points)[0]
@@ -1296,14 +1349,21 @@ def boosted_lr(lr: float, history, it: int, config: EditConfig) -> float:
     (``max(boost_horizon - it, w)``); if that covers less than ``boost_margin`` times the distance still to go
     (to ``stop_distance``), the rate is multiplied by ``lr_boost`` and capped at ``lr_max``. Otherwise, and between
     checks, it is returned unchanged."""
-    w = config.boost_window
-    if config.lr_boost <= 1 or lr >= config.lr_max or it < w or it % w != 0:
-        return lr
-    pace = (history[it - w] - history[it]) / w
-    to_go = history[it] - config.stop_distance
-    if to_go <= 0 or pace * max(config.boost_horizon - it, w) >= config.boost_margin * to_go:
+    if config.lr_boost <= 1 or lr >= config.lr_max or not pace_short(history, it, config):
         return lr
     return min(lr * config.lr_boost, config.lr_max)
+
+
+def pace_short(history, it: int, config: EditConfig) -> bool:
+    """Whether the pace check after iteration ``it`` finds the drag too slow: on every ``boost_window``-th
+    iteration, the pace over the window projected to the horizon covers less than ``boost_margin`` times the
+    distance still to go (``boosted_lr``'s test, whatever the rate). False between checks."""
+    w = config.boost_window
+    if it < w or it % w != 0:
+        return False
+    pace = (history[it - w] - history[it]) / w
+    to_go = history[it] - config.stop_distance
+    return to_go > 0 and pace * max(config.boost_horizon - it, w) < config.boost_margin * to_go
 
 
 def _distances(drag: _Drag) -> torch.Tensor:
@@ -1312,16 +1372,22 @@ def _distances(drag: _Drag) -> torch.Tensor:
     return d if drag.off_surface is None else d + drag.off_surface
 
 
+def _path_ramp(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float) -> torch.Tensor:
+    """(m,) ramp of ``points`` by their distance d to the nearest drag path (segments start -> end): 0 for
+    d <= radius, rising linearly to 1 at 2 radius (``radius`` > 0)."""
+    ab = ends - starts  # (n, 3)
+    ap = points[:, None, :] - starts[None]  # (m, n, 3)
+    t = ((ap * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]).clamp(0.0, 1.0)
+    d = (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
+    return ((d - radius) / radius).clamp(0.0, 1.0)
+
+
 def _path_falloff(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float):
     """(m,) weights of ``points`` by their distance d to the nearest drag path (segments start -> end): 0 for
     d <= radius, rising linearly to 1 at 2 radius. None when ``radius`` is 0 (every point weighs 1)."""
     if radius <= 0:
         return None
-    ab = ends - starts  # (n, 3)
-    ap = points[:, None, :] - starts[None]  # (m, n, 3)
-    t = ((ap * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]).clamp(0.0, 1.0)
-    d = (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
-    w = ((d - radius) / radius).clamp(0.0, 1.0)
+    w = _path_ramp(points, starts, ends, radius)
     if not bool((w > 0).any()):
         raise EditError(f"EditConfig.structure_free_radius {radius:g} frees every structure point (the drag path "
                         f"is within {radius:g} of all of them): use a smaller radius")

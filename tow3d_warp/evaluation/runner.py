@@ -115,17 +115,24 @@ def _defaults_note(digest) -> str:
 
 # EditConfig fields that only some methods read, left out of the other methods' digests: a change of one of them
 # (or its addition) does not invalidate the entries of methods that never read it. shove_balance combines the
-# shove's two terms, which only ToW3D has.
-METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",)}
+# shove's two terms, which only ToW3D has; the far-field hold (hold_*) belongs to the structure module.
+METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",), **{f"hold_{k}": ("tow3d", "structure-only")
+                                                     for k in ("weight", "radius", "points", "decay")}}
+# Fields that do nothing while a switch has its off value, left out of every digest then (so adding an option that
+# is off by default does not invalidate earlier entries): prefix -> (switch, off value).
+INERT_UNLESS = {"hold_": ("hold_weight", 0.0)}
 
 
 def edit_defaults_digest(method: str) -> str:
     """12 hex digits of the sha256 of the default EditConfig as ``method`` reads it (its JSON, without the
-    method switches and the fields of METHOD_ONLY_FIELDS that are not the method's)."""
+    method switches, the fields of METHOD_ONLY_FIELDS that are not the method's and those INERT_UNLESS finds
+    switched off)."""
     from ..edit import EditConfig
 
-    d = {k: v for k, v in EditConfig().to_dict().items() if k not in ("structure", "semantic", "method")
-         and method in METHOD_ONLY_FIELDS.get(k, (method,))}
+    full = EditConfig().to_dict()
+    inert = [p for p, (switch, off) in INERT_UNLESS.items() if full.get(switch) == off]
+    d = {k: v for k, v in full.items() if k not in ("structure", "semantic", "method")
+         and method in METHOD_ONLY_FIELDS.get(k, (method,)) and not any(k.startswith(p) for p in inert)}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
