@@ -38,14 +38,11 @@ def _positions(mesh, mvp, resolution: int):
 
 
 def _path_distance(p: torch.Tensor, handles, targets) -> torch.Tensor:
-    d = None
-    for h, t in zip(handles, targets):
-        h, t = torch.tensor(h, dtype=p.dtype), torch.tensor(t, dtype=p.dtype)
-        ab = t - h
-        s = ((p - h) @ ab / ab.dot(ab).clamp_min(1e-12)).clamp(0, 1)
-        dd = (p - (h + s[..., None] * ab)).norm(dim=-1)
-        d = dd if d is None else torch.minimum(d, dd)
-    return d
+    """(..., ) distance of the points p (..., 3) to the nearest drag path."""
+    from tow3d_warp.edit import path_distance
+
+    starts, ends = torch.tensor(handles, dtype=p.dtype), torch.tensor(targets, dtype=p.dtype)
+    return path_distance(p.reshape(-1, 3), starts, ends).reshape(p.shape[:-1])
 
 
 def _psnr_views(se: torch.Tensor) -> float:

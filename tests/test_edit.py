@@ -205,16 +205,22 @@ def test_pace_short_is_the_boost_rules_test():
     assert pace_short([0.05] * 11, 10, c.replace(lr_boost=1.0))  # the test does not depend on the rate's settings
 
 
+def _path_distance_reference(points, starts, ends) -> np.ndarray:
+    """Each point's distance to the nearest segment start -> end, from a dense sampling of the segments (float64
+    numpy): an independent reference for the engine's closed-form segment distance."""
+    t = np.linspace(0.0, 1.0, 20001)
+    a, b = starts.double().numpy(), ends.double().numpy()
+    seg = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    return np.sqrt(((points.double().numpy()[:, None, None, :] - seg[None]) ** 2).sum(-1)).min(-1).min(-1)
+
+
 def _hold_reference(session, config, ws_geo):
     """The far-field hold recomputed from its definition: farthest-point samples of the first mesh, the distance
     to the drag paths by dense sampling of the segments (numpy float64), the SDF through ``generator.sdf``."""
     drag = session._drag
     v0 = drag.mesh0.verts
     pts = v0[farthest_point_sampling(v0, config.hold_points, start=config.seed % v0.shape[0])]
-    a, b = drag.handles0.double().numpy(), drag.targets.double().numpy()
-    t = np.linspace(0.0, 1.0, 20001)
-    seg = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
-    d = np.sqrt(((pts.double().numpy()[:, None, None, :] - seg[None]) ** 2).sum(-1)).min(-1).min(-1)
+    d = _path_distance_reference(pts, drag.handles0, drag.targets)
     r = np.clip((d - config.hold_radius) / config.hold_radius, 0.0, 1.0)
     offs = lattice_offsets(config.structure_patch_radius, config.structure_patch_spacing)
     lat = (pts[:, None, :] + offs[None]).reshape(-1, 3)
@@ -811,10 +817,7 @@ def test_structure_free_radius_weights(chair):
     ends = starts + torch.tensor([[0.0, 0.1, -0.05], [0.0, 0.0, 0.08]])
     r = 0.12
     w = _path_falloff(pts, starts, ends, r)
-    # independent reference: distance to each segment from a dense sampling of it, in float64 numpy
-    t = np.linspace(0.0, 1.0, 20001)
-    seg = starts.double().numpy()[:, None, :] + t[None, :, None] * (ends - starts).double().numpy()[:, None, :]
-    d = np.sqrt(((pts.double().numpy()[:, None, None, :] - seg[None]) ** 2).sum(-1)).min(-1).min(-1)
+    d = _path_distance_reference(pts, starts, ends)
     assert np.allclose(w.numpy(), np.clip((d - r) / r, 0.0, 1.0), atol=1e-4)
     assert (w == 0).any() and (w == 1).any() and ((w > 0) & (w < 1)).any()
     assert _path_falloff(pts, starts, ends, 0.0) is None

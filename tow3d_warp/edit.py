@@ -1372,14 +1372,18 @@ def _distances(drag: _Drag) -> torch.Tensor:
     return d if drag.off_surface is None else d + drag.off_surface
 
 
-def _path_ramp(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float) -> torch.Tensor:
-    """(m,) ramp of ``points`` by their distance d to the nearest drag path (segments start -> end): 0 for
-    d <= radius, rising linearly to 1 at 2 radius (``radius`` > 0)."""
+def path_distance(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor) -> torch.Tensor:
+    """(m,) distance of each of ``points`` (m, 3) to the nearest drag path (the segments start -> end, (n, 3))."""
     ab = ends - starts  # (n, 3)
     ap = points[:, None, :] - starts[None]  # (m, n, 3)
     t = ((ap * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]).clamp(0.0, 1.0)
-    d = (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
-    return ((d - radius) / radius).clamp(0.0, 1.0)
+    return (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
+
+
+def _path_ramp(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float) -> torch.Tensor:
+    """(m,) ramp of ``points`` by their distance d to the nearest drag path (segments start -> end): 0 for
+    d <= radius, rising linearly to 1 at 2 radius (``radius`` > 0)."""
+    return ((path_distance(points, starts, ends) - radius) / radius).clamp(0.0, 1.0)
 
 
 def _path_falloff(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float):
