@@ -273,6 +273,13 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert "2 (task, method) entries selected, 1 already done, 1 to run" in err
     res = json.loads((out / "results.json").read_text())
     assert set(res["entries"]) == {"car-t01/drag3d", "car-t01/tow3d"}
+    import scipy
+    import trimesh
+    import warp
+
+    assert res["runs"][1]["versions"] == {"warp-lang": warp.__version__, "torch": torch.__version__,
+                                          "numpy": np.__version__, "scipy": scipy.__version__,
+                                          "trimesh": trimesh.__version__}
     assert res["entries"]["car-t01/drag3d"] == first["entries"]["car-t01/drag3d"]
     assert [r["ran"] for r in res["runs"]] == [1, 1] and res["runs"][0]["interrupted"]
 
@@ -302,6 +309,7 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         assert e["mesh"]["chamfer_l1"] == pytest.approx(0.5 * (dab.mean() + dba.mean()), rel=1e-6)
         assert e["mesh"]["hausdorff"] == pytest.approx(max(dab.max(), dba.max()), rel=1e-6)
     report = (out / "report.md").read_text()
+    assert f"warp-lang {warp.__version__}, torch {torch.__version__}, numpy {np.__version__}" in report
     dg = runner_mod.edit_defaults_digest
     assert (f"EditConfig defaults digest per method: drag3d `{dg('drag3d')}`, structure-only `{dg('structure-only')}`, "
             f"semantic-only `{dg('semantic-only')}`, tow3d `{dg('tow3d')}`.") in report
@@ -335,16 +343,24 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
 
     real_config = edit_mod.EditConfig
     both = {m: digest(m) for m in ("drag3d", "structure-only", "semantic-only", "tow3d")}
-    assert len({both["drag3d"], both["structure-only"], both["semantic-only"]}) == 1 and both["tow3d"] != was
+    assert both["drag3d"] == both["semantic-only"] and both["tow3d"] != was
     monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(lr_boost=1.0))
     assert all(digest(m) != both[m] for m in both)
     monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(shove_balance="sum"))
     assert [digest(m) == both[m] for m in both] == [True, True, True, False]
     # the far-field hold is the structure module's (ToW3D and structure-only), and its fields count only when it is on
-    monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(hold_weight=50.0))
-    assert [digest(m) == both[m] for m in both] == [True, False, True, False]
-    monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(hold_radius=0.2, hold_decay=1.0))
-    assert all(digest(m) == both[m] for m in both)
+
+    def digests(**kw):
+        monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(**kw))
+        return [digest(m) for m in both]
+
+    on_cfg = {} if real_config().hold_weight != 0.0 else {"hold_weight": 50.0}  # the defaults, with the hold on
+    on, off = digests(**on_cfg), digests(hold_weight=0.0)
+    assert [a == b for a, b in zip(on, off)] == [True, False, True, False]
+    assert off[1] == off[0]  # with the hold off, structure-only reads what Drag3D reads
+    assert digests(hold_weight=0.0, hold_radius=0.2, hold_decay=1.0) == off
+    assert [a == b for a, b in zip(digests(**on_cfg, hold_radius=0.2), on)] == [True, False, True, False]
+    assert (list(both.values()) == on) == (real_config().hold_weight != 0.0)
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
     assert digest("drag3d") == was
 

@@ -736,7 +736,9 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
     L += ["", "Runs (the first command produced the entries; later ones resumed it):", ""]
     for r in store.runs:
         L.append(f"- `{_command(r)}` — {r.get('started')}, device {r.get('device')} ({r.get('device_name')}), "
-                 f"torch {r.get('torch')}; ran {r.get('ran', '?')} of {r.get('pending', '?')} pending entries"
+                 + (", ".join(f"{k} {v}" for k, v in r["versions"].items()) if r.get("versions")
+                    else f"torch {r.get('torch')}")
+                 + f"; ran {r.get('ran', '?')} of {r.get('pending', '?')} pending entries"
                  + (" (interrupted)" if r.get("interrupted") else ""))
     if len(devices) > 1:
         L.append(f"- Entries come from several devices ({', '.join(devices)}): compare wall times per device only.")

@@ -159,6 +159,20 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
+def package_versions() -> dict:
+    """The versions of the packages an entry's numbers depend on (the engine's and the metrics'), for the run
+    record: an unpinned install can bring other releases, and the numbers with them."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("warp-lang", "torch", "numpy", "scipy", "trimesh"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def device_description(device: torch.device) -> str:
     """The card's name for a CUDA device, else the CPU's model name and core count."""
     from ..hardware import device_description as describe
@@ -600,6 +614,7 @@ def run_evaluation(settings: EvalSettings, *, argv=None, report_path=None, log=N
     store.runs.append({"started": _now(), "argv": list(argv) if argv is not None else None,
                        "device": str(device), "device_name": device_description(device),
                        "threads": torch.get_num_threads(), "torch": torch.__version__,
+                       "versions": package_versions(),
                        "pending": len(pending), "selected": len(pairs), "suite_built_for_other_models": stale})
     store.save()
     log(f"{out}: {len(pairs)} (task, method) entries selected, {len(pairs) - len(pending)} already done, "
