@@ -213,7 +213,8 @@ class EditConfig:
             drag is held where it was. ``w`` starts at ``hold_weight`` and is multiplied by ``hold_decay`` at every
             pace check of the adaptive rate (``boost_window``) that finds the drag too slow, so a drag that needs
             the far field to give is let through. Only with ``structure`` on. Off by default (``hold_weight`` 0):
-            at 50 it keeps more of the shape and finishes fewer large drags (docs/METHOD.md has the measurement).
+            10 suits local edits (over the suite +0.8-0.9 dB PSNR, but edits meant to change the whole shape no
+            longer finish); 50 keeps more and finishes fewer large drags (docs/METHOD.md has the measurements).
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
