@@ -737,7 +737,7 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
     for r in store.runs:
         L.append(f"- `{_command(r)}` — {r.get('started')}, device {r.get('device')} ({r.get('device_name')}), "
                  + (", ".join(f"{k} {v}" for k, v in r["versions"].items()) if r.get("versions")
-                    else f"torch {r.get('torch')}")
+                    else f"torch {r.get('torch')}")  # runs recorded before the versions were
                  + f"; ran {r.get('ran', '?')} of {r.get('pending', '?')} pending entries"
                  + (" (interrupted)" if r.get("interrupted") else ""))
     if len(devices) > 1:

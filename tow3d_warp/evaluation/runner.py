@@ -613,8 +613,7 @@ def run_evaluation(settings: EvalSettings, *, argv=None, report_path=None, log=N
     pending = [(t, m) for t, m in pairs if entry_key(t.id, m) not in store.entries]
     store.runs.append({"started": _now(), "argv": list(argv) if argv is not None else None,
                        "device": str(device), "device_name": device_description(device),
-                       "threads": torch.get_num_threads(), "torch": torch.__version__,
-                       "versions": package_versions(),
+                       "threads": torch.get_num_threads(), "versions": package_versions(),
                        "pending": len(pending), "selected": len(pairs), "suite_built_for_other_models": stale})
     store.save()
     log(f"{out}: {len(pairs)} (task, method) entries selected, {len(pairs) - len(pending)} already done, "
