@@ -119,6 +119,8 @@ def test_config_errors():
         EditConfig(hold_points=0)
     with pytest.raises(EditError, match=r"^EditConfig.hold_weight must be a non-negative number, got -1$"):
         EditConfig(hold_weight=-1)
+    with pytest.raises(EditError, match=r"^EditConfig.hold_retry must be a bool, got 1$"):
+        EditConfig(hold_retry=1)
 
 
 def _two_terms(p):
@@ -265,7 +267,7 @@ def test_far_field_hold_in_a_run(chair):
 
     _, states = run("drag3d", hold_weight=50.0)
     assert all(st.losses["hold"] == 0.0 for st in states)
-    cfg = dict(hold_points=96, hold_decay=1.0, w_sem=0.0, boost_window=4)
+    cfg = dict(hold_points=96, hold_decay=1.0, w_sem=0.0, boost_window=4, hold_retry=False)
     held, states = run("structure-only", hold_weight=200.0, **cfg)
     assert all(st.losses["hold"] > 0 for st in states[2:])
     free, _ = run("structure-only", hold_weight=0.0, **cfg)
@@ -273,6 +275,44 @@ def test_far_field_hold_in_a_run(chair):
     far_held, _ = _hold_reference(held, ref, held._ws_geo)
     far_free, _ = _hold_reference(free, ref, free._ws_geo)
     assert far_held < 0.5 * far_free
+
+
+def test_hold_retry_starts_again_without_the_hold(chair):
+    """A held drag that hits max_iters starts again from the drag's first shape without the hold: the second
+    attempt's states are exactly those of a run without the hold (the reset leaves nothing of the first attempt),
+    numbered on from the first attempt's; with hold_retry off, or when the run is stopped, there is no retry."""
+    cfg = config_for_method("structure-only", max_iters=3, **{**FAST, "hold_points": 96, "w_sem": 0.0,
+                                                                 "hold_weight": 200.0, "hold_decay": 1.0})
+
+    def run(config, stop_first=False):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        if stop_first:
+            s.stop()
+        return s, _run(s, config)
+
+    held, states = run(cfg)
+    free, free_states = run(cfg.replace(hold_weight=0.0))
+    assert [st.iteration for st in states] == list(range(7))
+    assert [st.stop_reason for st in states] == [None] * 6 + ["max_iters"]
+    assert [st.restarted for st in states] == [False] * 4 + [True, False, False]
+    # (the hold is measured on the shape before each step: 0 on the first shape)
+    assert [st.losses["hold"] > 0 for st in states] == [False, False, True, True, False, False, False]
+    assert free_states[-1].stop_reason == "max_iters" and free_states[-1].max_distance > cfg.stop_distance
+    for a, b in zip(states[4:], free_states[1:]):
+        assert torch.equal(a.handles, b.handles) and torch.equal(a.distances, b.distances)
+        assert a.losses == b.losses
+    assert torch.equal(held.ws[0], free.ws[0])
+    assert torch.equal(states[-1].mesh.verts, free_states[-1].mesh.verts)
+    # the first attempt's last state is where it got with the hold: not the retry's result
+    assert not torch.equal(states[3].handles, states[-1].handles)
+
+    off, off_states = run(cfg.replace(hold_retry=False))
+    assert [st.iteration for st in off_states] == list(range(4)) and off_states[-1].stop_reason == "max_iters"
+    assert torch.equal(off_states[-1].handles, states[3].handles)
+    _, stopped = run(cfg, stop_first=True)
+    assert [(st.iteration, st.stop_reason) for st in stopped] == [(0, "stopped")]
 
 
 def test_adaptive_rate_in_a_run(chair):
@@ -384,7 +424,7 @@ def test_handle_distance_falls(chair, method, iters):
     s = EditSession(chair, seed=3)
     h, t = _top_handle(s)
     s.set_drag(h[None], t[None])
-    states = _run(s, config_for_method(method, max_iters=iters, **FAST))
+    states = _run(s, config_for_method(method, max_iters=iters, hold_retry=False, **FAST))
     assert [st.iteration for st in states] == list(range(iters + 1))
     assert states[-1].stop_reason == "max_iters"
     d = [st.max_distance for st in states]
@@ -800,7 +840,7 @@ def test_value_checks_are_on_between_iterations(chair):
     planes = torch.zeros(3, 4, 4, 2)
     bad = torch.tensor([[0.0, float("nan"), 0.0]])
     seen = 0
-    for state in s.run(config_for_method("tow3d", max_iters=2, n_views=2, view_resolution=64)):
+    for state in s.run(config_for_method("tow3d", max_iters=2, n_views=2, view_resolution=64, hold_retry=False)):
         assert not _bridge._SKIP_VALUE_CHECKS.get()
         with pytest.raises(ValueError, match="points contains NaN or Inf values"):
             sample_triplane(planes, bad)
@@ -864,7 +904,7 @@ def test_shove_balance_in_the_loop(chair, monkeypatch):
                             ("structure-only", "sum")):
         s.set_drag(h[None], t[None])
         calls.clear()
-        _run(s, config_for_method(method, max_iters=2, shove_balance=balance, w_sem=0.5, **FAST))
+        _run(s, config_for_method(method, max_iters=2, shove_balance=balance, w_sem=0.5, hold_retry=False, **FAST))
         assert calls == ([([1.0, 0.5], True)] * 2 if (method, balance) == ("tow3d", "norm") else []), calls
         latents[method, balance] = s.ws[0].clone()
         s.undo()

@@ -44,7 +44,8 @@ def test_stage_frames_equal_states(chair, handle, tmp_path):
             _write_state(w, k, st)
             states.append(st)
     tl = read_timeline(path)
-    assert tl.frames == [0, 1, 2, 3]
+    # the far-field hold keeps this drag from its target in 3 iterations: 3 more from the first shape without it
+    assert tl.frames == list(range(7)) and [st.restarted for st in states].index(True) == 4
     for k, st in enumerate(states):
         fd = tl.frame(k)
         np.testing.assert_array_equal(fd.verts, st.mesh.verts.numpy())
@@ -72,6 +73,18 @@ def test_edit_cli_end_to_end(handle, tmp_path, capsys):
     for name in ("run_before.png", "run_after.png"):
         assert (tmp_path / name).stat().st_size > 1000
     assert f"{out}: 4 frames (3 iterations" in text and "handle 0: distance 0.0400 ->" in text
+
+
+def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
+    out = tmp_path / "held.usdc"
+    rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png",
+                    "--set", "n_structure=32"))
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert read_timeline(out).frames == list(range(5))
+    assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
+            "shape without it (hold_retry)") in text
+    assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: the hold's retry)" in text
 
 
 def test_task_file(handle, tmp_path, capsys):

@@ -294,7 +294,10 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     pb = sample_surface(orig.verts.double(), orig.faces, 1500, seed=0)[0].numpy()
     for method in ("drag3d", "tow3d"):
         e = res["entries"][f"car-t01/{method}"]
-        assert e["status"] == "ok" and e["iterations"] == 2 and e["max_iters"] == 2 and e["reached"] is False
+        # ToW3D's far-field hold keeps the drag short in 2 iterations: the retry runs 2 more without it
+        retry = method == "tow3d"
+        assert e["status"] == "ok" and e["max_iters"] == 2 and e["reached"] is False
+        assert e["iterations"] == (4 if retry else 2) and e["hold_retry_at"] == (2 if retry else None)
         assert e["initial_distances"] == pytest.approx([SIZES[e["size"]]], abs=1e-4)
         assert e["final_max_distance"] < e["initial_distances"][0]
         assert e["wall_time_s"] > 0 and len(e["image"]["per_view"]["psnr"]) == 2

@@ -212,9 +212,14 @@ class EditConfig:
             ramping from 0 within ``hold_radius`` of a drag's path to 1 at twice that, so the surface far from the
             drag is held where it was. ``w`` starts at ``hold_weight`` and is multiplied by ``hold_decay`` at every
             pace check of the adaptive rate (``boost_window``) that finds the drag too slow, so a drag that needs
-            the far field to give is let through. Only with ``structure`` on. Off by default (``hold_weight`` 0):
-            10 suits local edits (over the suite +0.8-0.9 dB PSNR, but edits meant to change the whole shape no
-            longer finish); 50 keeps more and finishes fewer large drags (docs/METHOD.md has the measurements).
+            the far field to give is let through. Only with ``structure`` on. The default 10 (nineteenth session,
+            with ``hold_retry``) gains 0.8-0.9 dB PSNR across the suite over no hold; 50 keeps more and finishes
+            fewer large drags; 0 turns it off, ToW3D as the paper has it (docs/METHOD.md has the measurements).
+        hold_retry: with the hold on, a drag that hits ``max_iters`` without reaching its targets starts again
+            from its first shape without the hold, for up to ``max_iters`` more iterations (so a run can take twice
+            ``max_iters``): the hold blocks edits whose intended change is global (taller, longer legs), and these
+            finish without it. The first state of the second attempt has ``restarted`` set. False: the run stops
+            at ``max_iters``.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -266,10 +271,11 @@ class EditConfig:
     arap_rounds: int = 1
     arap_iterations: int = 8
     data_weight: float = 1.0
-    hold_weight: float = 0.0
+    hold_weight: float = 10.0
     hold_radius: float = 0.1
     hold_points: int = 512
     hold_decay: float = 0.5
+    hold_retry: bool = True
     n_views: int = 6
     view_resolution: int = 128
     view_radius: float = 1.6
@@ -337,6 +343,8 @@ class EditConfig:
             raise EditError("EditConfig.structure and EditConfig.semantic must be bools")
         if not isinstance(self.cuda_graphs, bool):
             raise EditError(f"EditConfig.cuda_graphs must be a bool, got {self.cuda_graphs!r}")
+        if not isinstance(self.hold_retry, bool):
+            raise EditError(f"EditConfig.hold_retry must be a bool, got {self.hold_retry!r}")
         if self.keep is not None and not isinstance(self.keep, KeepRegion):
             if isinstance(self.keep, dict):
                 object.__setattr__(self, "keep", KeepRegion.from_dict(self.keep))
@@ -454,7 +462,9 @@ class IterationState:
     structure: (m, 3) tracked structure points or None;
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
     lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for the first state a
-    ``run()`` call yields, the shape it starts from).
+    ``run()`` call yields, the shape it starts from);
+    restarted: True for the first state after the far-field hold's retry (``EditConfig.hold_retry``): the drag
+    started again from its first shape without the hold, and this is its first step.
     """
 
     iteration: int
@@ -467,6 +477,7 @@ class IterationState:
     time_s: float
     stop_reason: str | None = None
     lr: float | None = None
+    restarted: bool = False
 
     @property
     def max_distance(self) -> float:
@@ -754,6 +765,38 @@ class EditSession:
 
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
              meshes: bool = True):
+        """One run: the attempt with the config; with the far-field hold on and ``hold_retry``, an attempt that
+        hits ``max_iters`` is followed by a second one from the drag's first shape without the hold."""
+        retry = config.hold_retry and config.structure and config.hold_weight > 0 and config.max_iters > 0
+        state = None
+        for state in self._attempt(config, drag, start, stop, encoder, t0, meshes):
+            if retry and state.stop_reason == "max_iters" and not self._stop:
+                break
+            yield state
+        else:
+            return
+        # the held drag did not reach its targets: the hold kept a far field that this drag needs to move. Start
+        # again from the drag's first shape, without the hold (ToW3D as the paper has it), with max_iters more.
+        yield dataclasses.replace(state, stop_reason=None)
+        self._restart(drag)
+        for k, state in enumerate(self._attempt(config.replace(hold_weight=0.0), drag, start, stop, encoder, t0,
+                                                meshes)):
+            if k == 0 and state.stop_reason is None:
+                continue  # the first shape again, shown by the next state's step from it
+            yield dataclasses.replace(state, restarted=True) if k == 1 else state
+
+    def _restart(self, drag: "_Drag") -> None:
+        """Put the drag back where it started: the first latent, handles and structure points."""
+        self._ws_geo = drag.ws_geo0.clone()
+        drag.handles = drag.handles0.clone()
+        drag.off_surface = None
+        if drag.structure0 is not None:
+            drag.structure = drag.structure0.clone()
+        self._mesh_cache = drag.mesh0
+        self._mesh_banded = False
+
+    def _attempt(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
+                 meshes: bool = True):
         from .ops._bridge import skip_value_checks
 
         self._prepare(drag, config, encoder)

@@ -267,6 +267,14 @@ def edit_main(argv) -> int:
                 _write_state(writer, k, state)
                 first = state if first is None else first
                 last = state
+                if state.restarted:
+                    msg = (f"the far-field hold kept the drag from its targets in {config.max_iters} iterations: "
+                           f"starting again from the first shape without it (hold_retry)")
+                    if bar is not None:
+                        bar.total += config.max_iters
+                        bar.write(msg)
+                    else:
+                        print(msg)
                 if bar is not None and k > 0:
                     bar.update(1)
                     bar.set_postfix_str(_postfix(state), refresh=False)
@@ -310,7 +318,8 @@ def edit_main(argv) -> int:
     if status == EXIT_INTERRUPTED:
         print(f"{prog}: interrupted; the stage holds the {n_it + 1} finished frames", file=sys.stderr)
     elif not reached:
-        print(f"  stopped at --max-iters {config.max_iters} before the stop distance {config.stop_distance:g} "
+        limit = f"--max-iters {config.max_iters}" + (" (twice: the hold's retry)" if n_it > config.max_iters else "")
+        print(f"  stopped at {limit} before the stop distance {config.stop_distance:g} "
               f"(largest distance {last.max_distance:.4f})")
     else:
         print(f"  reached the stop distance {config.stop_distance:g}")

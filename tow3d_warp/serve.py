@@ -710,6 +710,9 @@ class EditorServer:
                 if first_it is None:  # it/s counts from the state before the first step (set-up excluded)
                     first_it, t_first = state.iteration, time.perf_counter()
                 last = state
+                if state.restarted:
+                    self._message(f"the far-field hold kept the drag from its targets in {config.max_iters} "
+                                  f"iterations: starting again from the first shape without it")
                 self._record(state, first_it, time.perf_counter() - t_first)
         except EditError as exc:
             self._message(str(exc), "error", client)

@@ -20,7 +20,8 @@ Per entry, beside results.json:
   ``<task>__original.png`` with the initial handles: the tiles of the qualitative figure.
 
 An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
-within ``stop_distance``, the engine's stop rule), initial/final handle-target distances, the distance from each
+within ``stop_distance``, the engine's stop rule), hold_retry_at (the iteration after which the far-field hold's
+retry started the drag again from its first shape without the hold, or None), initial/final handle-target distances, the distance from each
 target to the edited surface (independent of the tracker), wall time of the edit (the engine's loop, model and
 encoder loading excluded) and of the metrics, the image metrics (per view and mean), the mesh metrics against
 the original mesh, statistics of the edited mesh, and for ground-truth tasks the Chamfer-L1 to the intended and
@@ -117,7 +118,7 @@ def _defaults_note(digest) -> str:
 # (or its addition) does not invalidate the entries of methods that never read it. shove_balance combines the
 # shove's two terms, which only ToW3D has; the far-field hold (hold_*) belongs to the structure module.
 METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",), **{f"hold_{k}": ("tow3d", "structure-only")
-                                                     for k in ("weight", "radius", "points", "decay")}}
+                                                     for k in ("weight", "radius", "points", "decay", "retry")}}
 # Fields that do nothing while a switch has its off value, left out of every digest then (so adding an option that
 # is off by default does not invalidate earlier entries): prefix -> (switch, off value).
 INERT_UNLESS = {"hold_": ("hold_weight", 0.0)}
@@ -453,9 +454,12 @@ class _Runner:
         try:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
+            retried = None  # the iteration the hold's retry started again from the first shape (EditConfig.hold_retry)
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
+                if state.restarted:
+                    retried = state.iteration - 1
                 if bar is not None:
                     bar.set_postfix_str(f"it {state.iteration}/{cfg.max_iters} dist {state.max_distance:.4f}",
                                         refresh=False)
@@ -478,7 +482,7 @@ class _Runner:
                      initial_distances=first.distances.tolist(), final_distances=last.distances.tolist(),
                      final_max_distance=last.max_distance, wall_time_s=wall,
                      time_per_iteration_s=wall / max(1, last.iteration), final_losses=dict(last.losses),
-                     final_lr=last.lr)
+                     final_lr=last.lr, hold_retry_at=retried)
         if mesh.faces.shape[0]:
             _, d_surf, _ = closest_points_on_mesh(last.targets, mesh.verts, mesh.faces)
             entry["target_surface_distances"] = d_surf.tolist()
