@@ -549,7 +549,13 @@ def test_success_table_keeps_devices_apart():
     assert "cpu 30.0; cuda:0 2.0" in row and "cpu 3.00; cuda:0 0.20" in row
     store.entries.pop("a/tow3d")
     row = rep.success_table("tune")[2]
-    assert "| 2.0 | 0.20 |" in row
+    assert "| 2.0 | 0.20 |" in row and "hold retries" not in rep.success_table("tune")[0]
+    # entries that record the far-field hold's retry get a column counting the retried edits
+    store.entries["b/tow3d"]["hold_retry_at"] = 200
+    store.entries["c/tow3d"]["hold_retry_at"] = None
+    head, _, row = rep.success_table("tune")
+    assert head.endswith("| iterations | hold retries | wall s / edit | s / it |")
+    assert "| 10.0 | 1 | 2.0 | 0.20 |" in row
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -310,6 +310,7 @@ class _Report:
         r["final_median"] = statistics.median(finals) if finals else None
         r["surface"] = _mean(max(e["target_surface_distances"]) for e in ok if e.get("target_surface_distances"))
         r["iters"] = _mean(e["iterations"] for e in ok)
+        r["retries"] = sum(e.get("hold_retry_at") is not None for e in ok)
         devices = sorted({e.get("device", "?") for e in ok})
         per_dev = [(d, [e for e in ok if e.get("device", "?") == d]) for d in devices]
         if len(devices) > 1:  # times from different devices are not averaged together
@@ -324,16 +325,20 @@ class _Report:
         cats = self.cats(split)
         sizes = [s for s in ("small", "medium", "large") if any(e["split"] == split and e["size"] == s
                                                                 for e in self.entries.values())]
+        # results written before the far-field hold's retry have no hold_retry_at: no column for them
+        retries = any("hold_retry_at" in e for e in self.entries.values())
         head = (["Method", "tasks (ok)", "reached ≤ stop"] + [f"{c}" for c in cats] + sizes
-                + ["final dist mean", "median", "target–surface mean", "iterations", "wall s / edit", "s / it"])
+                + ["final dist mean", "median", "target–surface mean", "iterations"]
+                + (["hold retries"] if retries else []) + ["wall s / edit", "s / it"])
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for m in self.methods:
             r = self.success_rows(split, m)
             pct = lambda v: "n/a" if v is None else f"{100 * v:.0f}%"
             cells = [_label(m), f"{r['n']} ({r['ok']})", f"{r['reached']}/{r['n']} ({pct(r['share'])})"]
             cells += [pct(r.get(f"cat:{c}")) for c in cats] + [pct(r.get(f"size:{s}")) for s in sizes]
-            cells += [_f(r["final_mean"], 4), _f(r["final_median"], 4), _f(r["surface"], 4), _f(r["iters"], 1),
-                      r["wall"] if isinstance(r["wall"], str) else _f(r["wall"], 1),
+            cells += [_f(r["final_mean"], 4), _f(r["final_median"], 4), _f(r["surface"], 4), _f(r["iters"], 1)]
+            cells += [str(r["retries"])] if retries else []
+            cells += [r["wall"] if isinstance(r["wall"], str) else _f(r["wall"], 1),
                       r["per_it"] if isinstance(r["per_it"], str) else _f(r["per_it"], 2)]
             lines.append("| " + " | ".join(cells) + " |")
         return lines
