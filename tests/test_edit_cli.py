@@ -85,6 +85,13 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
             "shape without it (hold_retry)") in text
     assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: the hold's retry)" in text
+    # --no-hold: the hold off, so no retry
+    rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png", "--no-hold",
+                    "--set", "n_structure=32"))
+    text = capsys.readouterr().out
+    tl = read_timeline(out)
+    assert rc == 0 and tl.frames == [0, 1, 2] and tl.config["hold_weight"] == 0.0 and "hold_retry" not in text
+    assert "stopped at --max-iters 2 before" in text
 
 
 def test_task_file(handle, tmp_path, capsys):

@@ -383,7 +383,9 @@ def test_config_from_settings(fake):
     cfg = fake.current_config()
     assert cfg.method == "tow3d" and cfg.structure and cfg.semantic
     assert cfg.max_iters == 7 and isinstance(cfg.max_iters, int) and cfg.lr == 0.01 and cfg.n_views == 2
-    assert cfg.keep.kind == "sphere"
+    assert cfg.keep.kind == "sphere" and cfg.hold_weight == EditConfig().hold_weight > 0  # the hold on by default
+    fake.set_config(hold_weight=0.0)  # the page's "Far-field hold" field, 0: off
+    assert fake.current_config().hold_weight == 0.0
     fake.set_config(lr=-1.0)
     fake.click(*_ray_to((0.0, 0.0, 0.0)))
     assert not fake.request_run()

@@ -86,6 +86,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None, choices=("tow3d", "drag3d", "structure-only", "semantic-only"),
                    help="tow3d (default) or the Drag3D baseline; the ablations are structure-only, semantic-only")
     p.add_argument("--no-structure", action="store_true", help="turn the structure adaption module off")
+    p.add_argument("--no-hold", action="store_true",
+                   help="turn the far-field hold off (hold_weight 0): for an edit meant to change the whole shape "
+                        "(taller, longer legs), which the hold would block until its retry")
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
     p.add_argument("--max-iters", type=int, default=None, help="iteration limit (default 200)")
     p.add_argument("--lr", type=float, default=None,
@@ -180,6 +183,8 @@ def edit_main(argv) -> int:
     elif args.clip_weights is not None:
         kw["encoder"] = "clip"
     kw = _parse_set(p, args.set, kw)
+    if args.no_hold:
+        kw["hold_weight"] = 0.0
     if "rows" in kw and isinstance(kw["rows"], list):
         kw["rows"] = tuple(kw["rows"])
     try:

@@ -1144,6 +1144,9 @@ class EditorServer:
                                         step=0.1)
             g["w_sem"] = gui.add_number("Semantic weight", initial_value=float(base.w_sem), min=0.0, max=100.0,
                                         step=0.1)
+            # 0: off (ToW3D as the paper has it); held edits that do not reach their targets start again without it
+            g["hold_weight"] = gui.add_number("Far-field hold", initial_value=float(base.hold_weight), min=0.0,
+                                              max=1000.0, step=1.0)
             g["n_views"] = gui.add_number("Semantic views", initial_value=int(base.n_views), min=1, max=24, step=1)
             g["n_structure"] = gui.add_number("Structure points", initial_value=int(base.n_structure), min=8,
                                               max=4096, step=1)
@@ -1179,12 +1182,12 @@ class EditorServer:
             vals = {"method": label_to_method.get(g["method"].value, "tow3d")}
             for k in ("max_iters", "n_views", "n_structure"):
                 vals[k] = int(round(g[k].value))
-            for k in ("lr", "step_size", "stop_distance", "w_geo", "w_sem"):
+            for k in ("lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight"):
                 vals[k] = float(g[k].value)
             self.set_config(**vals)
 
-        for k in ("method", "max_iters", "lr", "step_size", "stop_distance", "w_geo", "w_sem", "n_views",
-                  "n_structure"):
+        for k in ("method", "max_iters", "lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight",
+                  "n_views", "n_structure"):
             g[k].on_update(sync_config)
         sync_config()
 
