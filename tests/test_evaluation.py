@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -280,6 +281,14 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert res["runs"][1]["versions"] == {"warp-lang": warp.__version__, "torch": torch.__version__,
                                           "numpy": np.__version__, "scipy": scipy.__version__,
                                           "trimesh": trimesh.__version__}
+    # the engine's commit, as git has it for this checkout (None outside one)
+    import subprocess
+
+    head = subprocess.run(["git", "-C", str(Path(__file__).parents[1]), "rev-parse", "HEAD"], capture_output=True,
+                          text=True)
+    engine = res["runs"][1]["engine"]
+    if head.returncode == 0:
+        assert re.fullmatch(r"[0-9a-f]{12}(\+dirty)?", engine) and head.stdout.startswith(engine[:12]), engine
     assert res["entries"]["car-t01/drag3d"] == first["entries"]["car-t01/drag3d"]
     assert [r["ran"] for r in res["runs"]] == [1, 1] and res["runs"][0]["interrupted"]
 

@@ -740,7 +740,9 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
              + ", ".join(f"{c} `{sha[:12]}`" for c, sha in (store.header.get("models") or {}).items()) + ".")
     L += ["", "Runs (the first command produced the entries; later ones resumed it):", ""]
     for r in store.runs:
-        L.append(f"- `{_command(r)}` — {r.get('started')}, device {r.get('device')} ({r.get('device_name')}), "
+        L.append(f"- `{_command(r)}` — {r.get('started')}, "
+                 + (f"engine {r['engine']}, " if r.get("engine") else "")  # recorded from the nineteenth session on
+                 + f"device {r.get('device')} ({r.get('device_name')}), "
                  + (", ".join(f"{k} {v}" for k, v in r["versions"].items()) if r.get("versions")
                     else f"torch {r.get('torch')}")  # runs recorded before the versions were
                  + f"; ran {r.get('ran', '?')} of {r.get('pending', '?')} pending entries"

@@ -174,6 +174,24 @@ def package_versions() -> dict:
     return out
 
 
+def engine_revision() -> str | None:
+    """The git commit of the engine's source (12 hex digits, "+dirty" when tracked files differ from it), for the
+    run record; None outside a git checkout (an installed wheel) or without git."""
+    import subprocess
+
+    src = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "-C", str(src), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                             text=True, timeout=10)
+        if rev.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--untracked-files=no", "--", "."],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev.stdout.strip() + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+
+
 def device_description(device: torch.device) -> str:
     """The card's name for a CUDA device, else the CPU's model name and core count."""
     from ..hardware import device_description as describe
@@ -618,6 +636,7 @@ def run_evaluation(settings: EvalSettings, *, argv=None, report_path=None, log=N
     store.runs.append({"started": _now(), "argv": list(argv) if argv is not None else None,
                        "device": str(device), "device_name": device_description(device),
                        "threads": torch.get_num_threads(), "versions": package_versions(),
+                       "engine": engine_revision(),
                        "pending": len(pending), "selected": len(pairs), "suite_built_for_other_models": stale})
     store.save()
     log(f"{out}: {len(pairs)} (task, method) entries selected, {len(pairs) - len(pending)} already done, "
