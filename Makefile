@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	# torch first, pinned, so nothing below pulls a multi-GB CUDA build
-	$(VPY) -m pip install -q torch==2.13.0
+	$(VPY) -m pip install -q -c constraints.txt torch==2.13.0
 	# every other package at the version constraints.txt records (the benchmark's environment)
 	$(VPY) -m pip install -q -c constraints.txt -e '.[test]'
 	touch $(STAMP)

@@ -72,7 +72,9 @@ def main(argv=None) -> int:
     h = v[v[:, 1].argmax()]
     s.set_drag(h[None], (h + torch.tensor([0.0, 0.2, 0.0]).clamp(max=0.49 - h[1]))[None])  # as profile_edit.py
     mode = None
-    for k, _ in enumerate(s.run(E.config_for_method(args.method, max_iters=args.iters + 2, stop_distance=0.0))):
+    # stop_distance 0: the drag never finishes, so the hold's retry is off (it would add a second attempt)
+    cfg = E.config_for_method(args.method, max_iters=args.iters + 2, stop_distance=0.0, hold_retry=False)
+    for k, _ in enumerate(s.run(cfg)):
         if k == 2:
             mode = Count()
             mode.__enter__()

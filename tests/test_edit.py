@@ -314,6 +314,39 @@ def test_hold_retry_starts_again_without_the_hold(chair):
     _, stopped = run(cfg, stop_first=True)
     assert [(st.iteration, st.stop_reason) for st in stopped] == [(0, "stopped")]
 
+    # a stop asked for while the caller has the held attempt's last state ends the run on it, no retry
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    seen = []
+    for st in s.run(cfg):
+        seen.append(st)
+        if st.iteration == cfg.max_iters and st.stop_reason is None:
+            s.stop()
+    assert [(st.iteration, st.stop_reason) for st in seen[3:]] == [(3, None), (3, "stopped")]
+    assert torch.equal(seen[-1].handles, states[3].handles) and torch.equal(s.ws[0], off.ws[0])
+
+
+def test_hold_retry_restarts_the_run_not_the_drag(chair):
+    """A second run of the same drag that the hold keeps short starts again from where that run started, not
+    from the drag's first shape: its retry is exactly a second run without the hold."""
+    cfg = config_for_method("structure-only", max_iters=2, **{**FAST, "hold_points": 96, "w_sem": 0.0,
+                                                                 "hold_weight": 200.0, "hold_decay": 1.0})
+
+    def two_runs(second):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        _run(s, cfg.replace(hold_weight=0.0))
+        return s, _run(s, second)
+
+    held, states = two_runs(cfg)
+    free, free_states = two_runs(cfg.replace(hold_weight=0.0))
+    assert [st.iteration for st in states] == [2, 3, 4, 5, 6] and states[3].restarted
+    for a, b in zip(states[3:], free_states[1:]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    assert torch.equal(held.ws[0], free.ws[0])
+
 
 def test_adaptive_rate_in_a_run(chair):
     """The states report the drag step's rate; it follows the rule on the run's own distances, and the boosted

@@ -163,7 +163,7 @@ class EditConfig:
         shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
         rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
             freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
-        max_iters: iteration limit of one run.
+        max_iters: iteration limit of one run (of each of its two attempts when the hold's retry runs, below).
         stop_distance: the run stops once every tracked handle is this close to its target (paper: 1e-3).
     Drag locally
         step_size, step_min: length of the motion-supervision step d_i: ``step_size``, shortened to the
@@ -215,11 +215,11 @@ class EditConfig:
             the far field to give is let through. Only with ``structure`` on. The default 10 (nineteenth session,
             with ``hold_retry``) gains 0.8-0.9 dB PSNR across the suite over no hold; 50 keeps more and finishes
             fewer large drags; 0 turns it off, ToW3D as the paper has it (docs/METHOD.md has the measurements).
-        hold_retry: with the hold on, a drag that hits ``max_iters`` without reaching its targets starts again
-            from its first shape without the hold, for up to ``max_iters`` more iterations (so a run can take twice
-            ``max_iters``): the hold blocks edits whose intended change is global (taller, longer legs), and these
-            finish without it. The first state of the second attempt has ``restarted`` set. False: the run stops
-            at ``max_iters``.
+        hold_retry: with the hold on, a run that hits ``max_iters`` without reaching its targets starts again
+            from the shape it started from (for a new drag, its first shape) without the hold, for up to
+            ``max_iters`` more iterations (so a run can take twice ``max_iters``): the hold blocks edits whose
+            intended change is global (taller, longer legs), and these finish without it. The first state of the
+            second attempt has ``restarted`` set. False: the run stops at ``max_iters``.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -463,8 +463,8 @@ class IterationState:
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
     lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for the first state a
     ``run()`` call yields, the shape it starts from);
-    restarted: True for the first state after the far-field hold's retry (``EditConfig.hold_retry``): the drag
-    started again from its first shape without the hold, and this is its first step.
+    restarted: True for the first state after the far-field hold's retry (``EditConfig.hold_retry``): the run
+    started again, without the hold, from the shape it started from, and this is its first step.
     """
 
     iteration: int
@@ -741,7 +741,11 @@ class EditSession:
         """Optimise the current drag; yields the state of iteration 0 (the shape as it is) and then one state per
         iteration until every handle is within ``stop_distance`` of its target, ``max_iters`` iterations have
         run in this call, or :meth:`stop` is called (or the caller stops iterating). The last state has a
-        ``stop_reason``. The session keeps the latent of the last finished iteration.
+        ``stop_reason``. The session keeps the latent of the last finished iteration. With the far-field hold on
+        and ``hold_retry``, a call that hits ``max_iters`` yields that state without a stop reason and starts again
+        without the hold from the shape it started from (up to ``max_iters`` more iterations, numbered on; the
+        first has ``restarted`` set); a stop asked for just then ends it on the held state, yielded once more with
+        ``stop_reason`` "stopped".
 
         ``meshes=False`` skips the per-iteration mesh of the states (their ``mesh`` is None, except iteration 0's
         and the last state's): for callers that only need the result, such as the evaluation, it saves one mesh
@@ -766,8 +770,11 @@ class EditSession:
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
              meshes: bool = True):
         """One run: the attempt with the config; with the far-field hold on and ``hold_retry``, an attempt that
-        hits ``max_iters`` is followed by a second one from the drag's first shape without the hold."""
+        hits ``max_iters`` is followed by a second one, without the hold, from the shape this run started from."""
         retry = config.hold_retry and config.structure and config.hold_weight > 0 and config.max_iters > 0
+        if retry:
+            self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
+        start_state = self._run_start(drag) if retry else None
         state = None
         for state in self._attempt(config, drag, start, stop, encoder, t0, meshes):
             if retry and state.stop_reason == "max_iters" and not self._stop:
@@ -776,24 +783,32 @@ class EditSession:
         else:
             return
         # the held drag did not reach its targets: the hold kept a far field that this drag needs to move. Start
-        # again from the drag's first shape, without the hold (ToW3D as the paper has it), with max_iters more.
+        # this run again without the hold (ToW3D as the paper has it), with max_iters more.
         yield dataclasses.replace(state, stop_reason=None)
-        self._restart(drag)
+        if self._stop:  # asked to stop while the caller had the held attempt's last state: end on it
+            yield dataclasses.replace(state, stop_reason="stopped")
+            return
+        self._run_restore(drag, start_state)
         for k, state in enumerate(self._attempt(config.replace(hold_weight=0.0), drag, start, stop, encoder, t0,
                                                 meshes)):
             if k == 0 and state.stop_reason is None:
-                continue  # the first shape again, shown by the next state's step from it
+                continue  # the run's first shape again, shown by the next state's step from it
             yield dataclasses.replace(state, restarted=True) if k == 1 else state
 
-    def _restart(self, drag: "_Drag") -> None:
-        """Put the drag back where it started: the first latent, handles and structure points."""
-        self._ws_geo = drag.ws_geo0.clone()
-        drag.handles = drag.handles0.clone()
-        drag.off_surface = None
-        if drag.structure0 is not None:
-            drag.structure = drag.structure0.clone()
-        self._mesh_cache = drag.mesh0
-        self._mesh_banded = False
+    def _run_start(self, drag: "_Drag") -> tuple:
+        """What the hold's retry restores: the latent, the tracked handles (and their surface gap), the tracked
+        structure points and the mesh at the start of a run (for a new drag, its first shape)."""
+        structure = None if drag.structure is None else drag.structure.clone()
+        off = None if drag.off_surface is None else drag.off_surface.clone()
+        return self._ws_geo.clone(), drag.handles.clone(), off, structure, self._mesh_cache, self._mesh_banded
+
+    def _run_restore(self, drag: "_Drag", saved: tuple) -> None:
+        ws, handles, off, structure, mesh, banded = saved
+        self._ws_geo = ws.clone()
+        drag.handles = handles.clone()
+        drag.off_surface = None if off is None else off.clone()
+        drag.structure = None if structure is None else structure.clone()
+        self._mesh_cache, self._mesh_banded = mesh, banded
 
     def _attempt(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
                  meshes: bool = True):

@@ -90,7 +90,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="turn the far-field hold off (hold_weight 0): for an edit meant to change the whole shape "
                         "(taller, longer legs), which the hold would block until its retry")
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
-    p.add_argument("--max-iters", type=int, default=None, help="iteration limit (default 200)")
+    p.add_argument("--max-iters", type=int, default=None,
+                   help="iteration limit (default 200; with the far-field hold on, a drag that has not reached its "
+                        "targets by then starts again without it for as many more)")
     p.add_argument("--lr", type=float, default=None,
                    help="Adam learning rate the drag step starts at (default 2e-3; it rises up to lr_max = 8e-3 "
                         "when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")

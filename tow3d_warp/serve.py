@@ -701,7 +701,10 @@ class EditorServer:
                     self._drag_dirty = False
                     self.history = []
             self._run_index += 1
-            self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations) ...")
+            retry = config.hold_retry and config.structure and config.hold_weight > 0
+            self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
+                          + (", and as many more without the far-field hold if it keeps the drag from its targets"
+                             if retry else "") + ") ...")
             first_it = t_first = None
             for state in session.run(config):
                 # run() clears the session's stop flag when it starts: repeat a Stop that came before that
@@ -712,7 +715,7 @@ class EditorServer:
                 last = state
                 if state.restarted:
                     self._message(f"the far-field hold kept the drag from its targets in {config.max_iters} "
-                                  f"iterations: starting again from the first shape without it")
+                                  f"iterations: starting this run again from where it started, without the hold")
                 self._record(state, first_it, time.perf_counter() - t_first)
         except EditError as exc:
             self._message(str(exc), "error", client)

@@ -21,11 +21,11 @@ Per entry, beside results.json:
 
 An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
 within ``stop_distance``, the engine's stop rule), hold_retry_at (the iteration after which the far-field hold's
-retry started the drag again from its first shape without the hold, or None), initial/final handle-target distances, the distance from each
-target to the edited surface (independent of the tracker), wall time of the edit (the engine's loop, model and
-encoder loading excluded) and of the metrics, the image metrics (per view and mean), the mesh metrics against
-the original mesh, statistics of the edited mesh, and for ground-truth tasks the Chamfer-L1 to the intended and
-original shapes (fitted and true procedural).
+retry started the drag again from its first shape without the hold, or None), initial/final handle-target
+distances, the distance from each target to the edited surface (independent of the tracker), wall time of the edit
+(the engine's loop, model and encoder loading excluded) and of the metrics, the image metrics (per view and mean),
+the mesh metrics against the original mesh, statistics of the edited mesh, and for ground-truth tasks the
+Chamfer-L1 to the intended and original shapes (fitted and true procedural).
 """
 
 from __future__ import annotations
@@ -175,19 +175,24 @@ def package_versions() -> dict:
 
 
 def engine_revision() -> str | None:
-    """The git commit of the engine's source (12 hex digits, "+dirty" when tracked files differ from it), for the
-    run record; None outside a git checkout (an installed wheel) or without git."""
+    """The git commit of the engine's source (12 hex digits, "+dirty" when tracked files of tow3d_warp/ or kernels/
+    differ from it), for the run record; None outside this project's checkout (an installed wheel) or without git."""
     import subprocess
 
     src = Path(__file__).resolve().parents[1]
     try:
+        top = subprocess.run(["git", "-C", str(src), "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                             timeout=10)
+        # the package must be this checkout's own tow3d_warp/ (not an install inside some other repository)
+        if top.returncode != 0 or (Path(top.stdout.strip()) / "tow3d_warp").resolve() != src:
+            return None
         rev = subprocess.run(["git", "-C", str(src), "rev-parse", "--short=12", "HEAD"], capture_output=True,
                              text=True, timeout=10)
-        if rev.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--untracked-files=no", "--", "."],
-                               capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", top.stdout.strip(), "status", "--porcelain", "--untracked-files=no",
+                                "--", "tow3d_warp", "kernels"], capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
+        return None
+    if rev.returncode != 0:
         return None
     return rev.stdout.strip() + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
 
@@ -472,14 +477,15 @@ class _Runner:
         try:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
-            retried = None  # the iteration the hold's retry started again from the first shape (EditConfig.hold_retry)
+            retried = None  # the iteration after which the hold's retry started again (EditConfig.hold_retry)
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
                 if state.restarted:
                     retried = state.iteration - 1
                 if bar is not None:
-                    bar.set_postfix_str(f"it {state.iteration}/{cfg.max_iters} dist {state.max_distance:.4f}",
+                    limit = cfg.max_iters * (2 if retried is not None else 1)  # the hold's retry: as many more
+                    bar.set_postfix_str(f"it {state.iteration}/{limit} dist {state.max_distance:.4f}",
                                         refresh=False)
                     bar.refresh()
         except (EditError, FloatingPointError, RuntimeError) as exc:
