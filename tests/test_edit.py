@@ -292,6 +292,10 @@ def test_hold_retry_starts_again_without_the_hold(chair):
             s.stop()
         return s, _run(s, config)
 
+    assert cfg.hold_retries and config_for_method("tow3d").hold_retries  # (on by default)
+    assert not any(c.hold_retries for c in (config_for_method("drag3d"), config_for_method("semantic-only"),
+                                            cfg.replace(hold_weight=0.0), cfg.replace(hold_retry=False),
+                                            cfg.replace(max_iters=0)))
     held, states = run(cfg)
     free, free_states = run(cfg.replace(hold_weight=0.0))
     assert [st.iteration for st in states] == list(range(7))

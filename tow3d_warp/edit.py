@@ -352,6 +352,12 @@ class EditConfig:
                 raise EditError(f"EditConfig.keep must be a KeepRegion or None, got {type(self.keep).__name__}")
 
     @property
+    def hold_retries(self) -> bool:
+        """Whether a run that hits ``max_iters`` is run again without the far-field hold (``hold_retry`` with the
+        hold on: the structure module and a positive ``hold_weight``)."""
+        return self.hold_retry and self.structure and self.hold_weight > 0 and self.max_iters > 0
+
+    @property
     def method(self) -> str:
         """The paper's name for this variant: tow3d, drag3d, structure-only or semantic-only."""
         return {(True, True): "tow3d", (False, False): "drag3d", (True, False): "structure-only",
@@ -771,7 +777,7 @@ class EditSession:
              meshes: bool = True):
         """One run: the attempt with the config; with the far-field hold on and ``hold_retry``, an attempt that
         hits ``max_iters`` is followed by a second one, without the hold, from the shape this run started from."""
-        retry = config.hold_retry and config.structure and config.hold_weight > 0 and config.max_iters > 0
+        retry = config.hold_retries
         if retry:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
         start_state = self._run_start(drag) if retry else None
@@ -800,15 +806,15 @@ class EditSession:
         structure points and the mesh at the start of a run (for a new drag, its first shape)."""
         structure = None if drag.structure is None else drag.structure.clone()
         off = None if drag.off_surface is None else drag.off_surface.clone()
-        return self._ws_geo.clone(), drag.handles.clone(), off, structure, self._mesh_cache, self._mesh_banded
+        return self._ws_geo.clone(), drag.handles.clone(), off, structure, self._mesh_cache
 
     def _run_restore(self, drag: "_Drag", saved: tuple) -> None:
-        ws, handles, off, structure, mesh, banded = saved
+        ws, handles, off, structure, mesh = saved
         self._ws_geo = ws.clone()
         drag.handles = handles.clone()
         drag.off_surface = None if off is None else off.clone()
         drag.structure = None if structure is None else structure.clone()
-        self._mesh_cache, self._mesh_banded = mesh, banded
+        self._mesh_cache, self._mesh_banded = mesh, False  # (a run starts from a whole-grid mesh: run()'s finally)
 
     def _attempt(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
                  meshes: bool = True):

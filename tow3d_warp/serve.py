@@ -701,10 +701,9 @@ class EditorServer:
                     self._drag_dirty = False
                     self.history = []
             self._run_index += 1
-            retry = config.hold_retry and config.structure and config.hold_weight > 0
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
                           + (", and as many more without the far-field hold if it keeps the drag from its targets"
-                             if retry else "") + ") ...")
+                             if config.hold_retries else "") + ") ...")
             first_it = t_first = None
             for state in session.run(config):
                 # run() clears the session's stop flag when it starts: repeat a Stop that came before that
