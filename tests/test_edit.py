@@ -8,8 +8,8 @@ import pytest
 import torch
 import trimesh
 
-from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, balanced_gradient, boosted_lr,
-                             config_for_method, pace_short)
+from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, ScalarAdam, balanced_gradient,
+                             boosted_lr, config_for_method, pace_short)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -121,6 +121,8 @@ def test_config_errors():
         EditConfig(hold_weight=-1)
     with pytest.raises(EditError, match=r"^EditConfig.hold_retry must be a bool, got 1$"):
         EditConfig(hold_retry=1)
+    with pytest.raises(EditError, match=r"^EditConfig.far_metric must be a non-negative number, got -0.1$"):
+        EditConfig(far_metric=-0.1)
 
 
 def _two_terms(p):
@@ -267,7 +269,7 @@ def test_far_field_hold_in_a_run(chair):
 
     _, states = run("drag3d", hold_weight=50.0)
     assert all(st.losses["hold"] == 0.0 for st in states)
-    cfg = dict(hold_points=96, hold_decay=1.0, w_sem=0.0, boost_window=4, hold_retry=False)
+    cfg = dict(hold_points=96, hold_decay=1.0, w_sem=0.0, boost_window=4, hold_retry=False, far_metric=0.0)
     held, states = run("structure-only", hold_weight=200.0, **cfg)
     assert all(st.losses["hold"] > 0 for st in states[2:])
     free, _ = run("structure-only", hold_weight=0.0, **cfg)
@@ -277,12 +279,131 @@ def test_far_field_hold_in_a_run(chair):
     assert far_held < 0.5 * far_free
 
 
+def test_scalar_adam_against_reference():
+    """ScalarAdam is Adam (bias-corrected moments) with one second moment, the mean of the squared entries: its
+    steps keep the gradient's direction; a changed rate applies from the next step."""
+    gen = torch.Generator().manual_seed(0)
+    p = torch.randn(3, 5, generator=gen, dtype=torch.float64)
+    grads = [torch.randn(3, 5, generator=gen, dtype=torch.float64) for _ in range(4)]
+    opt = ScalarAdam([p], lr=0.1)
+    x, m, v = p.detach().numpy().copy(), np.zeros((3, 5)), 0.0
+    for t, gr in enumerate(grads, 1):
+        lr = 0.1 if t < 3 else 0.4
+        opt.param_groups[0]["lr"] = lr
+        opt.zero_grad()
+        p.grad = gr.clone()
+        opt.step()
+        m = 0.9 * m + 0.1 * gr.numpy()
+        v = 0.999 * v + 0.001 * float((gr.numpy() ** 2).mean())
+        x = x - lr * (m / (1 - 0.9 ** t)) / (math.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+        np.testing.assert_allclose(p.detach().numpy(), x, rtol=1e-12, atol=1e-12)
+    # the first step is the gradient's direction, scaled to an RMS of lr
+    q = torch.zeros(4, dtype=torch.float64)
+    opt = ScalarAdam([q], lr=0.01)
+    q.grad = torch.tensor([3.0, -1.0, 0.5, 0.0], dtype=torch.float64)
+    opt.step()
+    want = -0.01 * q.grad / q.grad.pow(2).mean().sqrt()
+    torch.testing.assert_close(q.detach(), want, rtol=1e-6, atol=0)
+    with pytest.raises(ValueError, match=r"^ScalarAdam optimises one tensor, got 2$"):
+        ScalarAdam([q, p], lr=0.1)
+
+
+METRIC = dict(rows=(12, None), hold_points=48, w_sem=0.0)  # 4 optimised rows: a Jacobian of 256 columns
+
+
+def test_far_jacobian_against_autograd(chair):
+    """far_jacobian (forward differences) against autograd's vector-Jacobian products of the same far-field SDF,
+    restated with the public SDF query on the hold's lattice (recomputed from its definition)."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    cfg = config_for_method("structure-only", **{**FAST, **METRIC})
+    J = s.far_jacobian(cfg).double()
+    drag = s._drag
+    v0 = drag.mesh0.verts
+    pts = v0[farthest_point_sampling(v0, cfg.hold_points, start=cfg.seed % v0.shape[0])]
+    r = np.clip((_path_distance_reference(pts, drag.handles0, drag.targets) - cfg.hold_radius) / cfg.hold_radius,
+                0.0, 1.0)
+    keep = r > 0
+    offs = lattice_offsets(cfg.structure_patch_radius, cfg.structure_patch_spacing)
+    lat = (pts[torch.from_numpy(keep)][:, None, :] + offs[None]).reshape(-1, 3)
+    w = torch.from_numpy(np.sqrt(r[keep])).float()[:, None].expand(-1, offs.shape[0]).reshape(-1)
+    assert J.shape == (lat.shape[0], 4 * chair.generator.config.w_dim)
+    ws0 = s.ws[0]
+    param = ws0[:, 12:].clone().requires_grad_(True)
+    far = chair.generator.sdf(torch.cat([ws0[:, :12], param], 1), lat)[0, :, 0] * w
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        u = torch.randn(far.shape[0], generator=gen)
+        (vjp,) = torch.autograd.grad(far, param, u, retain_graph=True)
+        fd = J.T @ u.double()
+        assert float((fd - vjp.reshape(-1).double()).norm() / vjp.norm()) < 0.03
+    with pytest.raises(EditError, match=r"^far_jacobian needs a drag: call set_drag first$"):
+        EditSession(chair, seed=3).far_jacobian(cfg)
+
+
+def test_far_metric_filters_the_drag_step(chair):
+    """With the far-field metric a drag step is ScalarAdam's on the filtered gradient e (J^T J / m + e I)^-1 g (the
+    filter recomputed here in numpy from far_jacobian, e = far_metric x the mean eigenvalue of J^T J / m); g is the
+    SDF part's gradient, restated as in the test above; the shove's rate is set negligible."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    cfg = config_for_method("structure-only", max_iters=1, w_motion=0.0, hold_weight=0.0, shove_lr=1e-12,
+                            hold_retry=False, **{**FAST, **METRIC})
+    J = s.far_jacobian(cfg).double().numpy()
+    B = J.T @ J / J.shape[0]
+    e = cfg.far_metric * np.trace(B) / B.shape[0]
+    filt = e * np.linalg.inv(B + e * np.eye(B.shape[0]))
+    g = s.generator
+    ws0 = s.ws[0]
+    param = ws0[:, 12:].clone().requires_grad_(True)
+    planes = g.synthesize(torch.cat([ws0[:, :12], param], 1), None).geo
+    h0 = s.handles[0]
+    d = (t - h0) / (t - h0).norm() * cfg.step_size
+    q = h0 + lattice_offsets(cfg.patch_radius, cfg.patch_spacing)
+    loss = (g.sdf(ws0, q + d, planes) - g.sdf(ws0, q, planes.detach())).abs().mean()
+    (grad,) = torch.autograd.grad(loss, param)
+    fg = filt @ grad.reshape(-1).double().numpy()
+    expected = -cfg.lr * fg / (np.sqrt((fg ** 2).mean()) + 1e-8)
+    _run(s, cfg)
+    delta = (s.ws[0][:, 12:] - ws0[:, 12:]).reshape(-1).double().numpy()
+    np.testing.assert_allclose(delta, expected, rtol=0, atol=2e-3 * np.abs(expected).max())
+    # the filter is not the identity: per-coordinate Adam's step (lr sign g) points elsewhere
+    plain = -cfg.lr * np.sign(grad.reshape(-1).numpy())
+    assert np.dot(delta, plain) / (np.linalg.norm(delta) * np.linalg.norm(plain)) < 0.9
+
+
+def test_far_metric_keeps_the_far_field(chair):
+    """The metric is the structure module's (never taken in a Drag3D run); over a few iterations of the same drag
+    it leaves the far field (the hold's measure, recomputed from its definition) nearer its first SDF than plain
+    Adam does (a seventh of it on this drag), while the handle still moves (0.007 of plain Adam's 0.011)."""
+    def run(method, **kw):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        cfg = {**FAST, "hold_points": 48, "w_sem": 0.0, "hold_weight": 0.0, "hold_retry": False, **kw}
+        return s, _run(s, config_for_method(method, max_iters=16, **cfg))
+
+    d3, _ = run("drag3d")
+    assert "metric_key" not in d3._drag.setup
+    metric, m_states = run("structure-only")
+    free, f_states = run("structure-only", far_metric=0.0)
+    ref = config_for_method("structure-only", **{**FAST, "hold_points": 48})
+    far_metric, _ = _hold_reference(metric, ref, metric._ws_geo)
+    far_free, _ = _hold_reference(free, ref, free._ws_geo)
+    assert far_metric < 0.3 * far_free
+    assert m_states[-1].max_distance < m_states[0].max_distance - 0.004
+    assert f_states[-1].max_distance < f_states[0].max_distance - 0.004
+
+
 def test_hold_retry_starts_again_without_the_hold(chair):
     """A held drag that hits max_iters starts again from the drag's first shape without the hold: the second
     attempt's states are exactly those of a run without the hold (the reset leaves nothing of the first attempt),
     numbered on from the first attempt's; with hold_retry off, or when the run is stopped, there is no retry."""
     cfg = config_for_method("structure-only", max_iters=3, **{**FAST, "hold_points": 96, "w_sem": 0.0,
-                                                                 "hold_weight": 200.0, "hold_decay": 1.0})
+                                                                 "hold_weight": 200.0, "hold_decay": 1.0,
+                                                                 "far_metric": 0.0})
 
     def run(config, stop_first=False):
         s = EditSession(chair, seed=3)
@@ -293,6 +414,7 @@ def test_hold_retry_starts_again_without_the_hold(chair):
         return s, _run(s, config)
 
     assert cfg.hold_retries and config_for_method("tow3d").hold_retries  # (on by default)
+    assert cfg.replace(hold_weight=0.0, far_metric=0.1).hold_retries  # the metric alone retries too (below)
     assert not any(c.hold_retries for c in (config_for_method("drag3d"), config_for_method("semantic-only"),
                                             cfg.replace(hold_weight=0.0), cfg.replace(hold_retry=False),
                                             cfg.replace(max_iters=0)))
@@ -331,11 +453,35 @@ def test_hold_retry_starts_again_without_the_hold(chair):
     assert torch.equal(seen[-1].handles, states[3].handles) and torch.equal(s.ws[0], off.ws[0])
 
 
+def test_hold_retry_drops_the_far_field_metric_too(chair):
+    """A run with the far-field metric (and the hold) that hits max_iters starts again without both: its second
+    attempt is exactly a run with neither."""
+    cfg = config_for_method("structure-only", max_iters=2, **{**FAST, **METRIC, "hold_weight": 200.0,
+                                                                 "hold_decay": 1.0})
+
+    def run(config):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        return s, _run(s, config)
+
+    both, states = run(cfg)
+    assert both._drag.setup["metric"] is not None
+    free, free_states = run(cfg.replace(hold_weight=0.0, far_metric=0.0))
+    assert [st.iteration for st in states] == list(range(5)) and states[3].restarted
+    for a, b in zip(states[3:], free_states[1:]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    assert torch.equal(both.ws[0], free.ws[0])
+    # the metric changed the first attempt: not the free run's first steps
+    assert not torch.equal(states[2].handles, free_states[2].handles)
+
+
 def test_hold_retry_restarts_the_run_not_the_drag(chair):
     """A second run of the same drag that the hold keeps short starts again from where that run started, not
     from the drag's first shape: its retry is exactly a second run without the hold."""
     cfg = config_for_method("structure-only", max_iters=2, **{**FAST, "hold_points": 96, "w_sem": 0.0,
-                                                                 "hold_weight": 200.0, "hold_decay": 1.0})
+                                                                 "hold_weight": 200.0, "hold_decay": 1.0,
+                                                                 "far_metric": 0.0})
 
     def two_runs(second):
         s = EditSession(chair, seed=3)

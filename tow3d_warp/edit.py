@@ -215,11 +215,22 @@ class EditConfig:
             the far field to give is let through. Only with ``structure`` on. The default 10 (nineteenth session,
             with ``hold_retry``) gains 0.8-0.9 dB PSNR across the suite over no hold; 50 keeps more and finishes
             fewer large drags; 0 turns it off, ToW3D as the paper has it (docs/METHOD.md has the measurements).
-        hold_retry: with the hold on, a run that hits ``max_iters`` without reaching its targets starts again
-            from the shape it started from (for a new drag, its first shape) without the hold, for up to
-            ``max_iters`` more iterations (so a run can take twice ``max_iters``): the hold blocks edits whose
-            intended change is global (taller, longer legs), and these finish without it. The first state of the
-            second attempt has ``restarted`` set. False: the run stops at ``max_iters``.
+        hold_retry: with the hold or the far-field metric (below) on, a run that hits ``max_iters`` without
+            reaching its targets starts again from the shape it started from (for a new drag, its first shape)
+            without either, for up to ``max_iters`` more iterations (so a run can take twice ``max_iters``): they
+            block or slow edits whose intended change is global (taller, longer legs), and these finish without
+            them. The first state of the second attempt has ``restarted`` set. False: the run stops at
+            ``max_iters``.
+        far_metric: the structure module's **far-field metric** (twentieth session; beyond the paper;
+            docs/METHOD.md has the measurement). At the start of a drag, J, the Jacobian of the far-field SDF (the
+            hold's lattice, each point weighted by the square root of its ramp) with respect to the optimised rows
+            of the latent, is taken by forward differences, and both steps' gradients are multiplied by
+            ``e (J^T J / m + e I)^-1`` with ``e`` = ``far_metric`` times the mean eigenvalue of ``J^T J / m``: a
+            direction of the latent that leaves the far field as it is passes unchanged, one that moves it is
+            scaled down by ``e / (lambda + e)``. The steps then use Adam with one second moment for the whole
+            tensor (``ScalarAdam``), which keeps that direction (per-coordinate Adam would undo it). Only with
+            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag; 0 turns it off
+            (Adam on the plain gradients, ToW3D as the paper has it).
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -276,6 +287,7 @@ class EditConfig:
     hold_points: int = 512
     hold_decay: float = 0.5
     hold_retry: bool = True
+    far_metric: float = 0.1
     n_views: int = 6
     view_resolution: int = 128
     view_radius: float = 1.6
@@ -309,7 +321,7 @@ class EditConfig:
                      "track_patch_spacing", "hold_radius"):
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "w_sdf", "step_min", "hold_weight"):
+                     "w_sdf", "step_min", "hold_weight", "far_metric"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
@@ -353,9 +365,10 @@ class EditConfig:
 
     @property
     def hold_retries(self) -> bool:
-        """Whether a run that hits ``max_iters`` is run again without the far-field hold (``hold_retry`` with the
-        hold on: the structure module and a positive ``hold_weight``)."""
-        return self.hold_retry and self.structure and self.hold_weight > 0 and self.max_iters > 0
+        """Whether a run that hits ``max_iters`` is run again without the far-field hold and metric (``hold_retry``
+        with either on: the structure module and a positive ``hold_weight`` or ``far_metric``)."""
+        return (self.hold_retry and self.structure and (self.hold_weight > 0 or self.far_metric > 0)
+                and self.max_iters > 0)
 
     @property
     def method(self) -> str:
@@ -775,8 +788,8 @@ class EditSession:
 
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
              meshes: bool = True):
-        """One run: the attempt with the config; with the far-field hold on and ``hold_retry``, an attempt that
-        hits ``max_iters`` is followed by a second one, without the hold, from the shape this run started from."""
+        """One run: the attempt with the config; with the far-field hold or metric on and ``hold_retry``, an attempt
+        that hits ``max_iters`` is followed by a second one, without either, from the shape this run started from."""
         retry = config.hold_retries
         if retry:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
@@ -788,14 +801,14 @@ class EditSession:
             yield state
         else:
             return
-        # the held drag did not reach its targets: the hold kept a far field that this drag needs to move. Start
-        # this run again without the hold (ToW3D as the paper has it), with max_iters more.
+        # the held drag did not reach its targets: the hold (or the metric) kept a far field that this drag needs to
+        # move. Start this run again without either (ToW3D as the paper has it), with max_iters more.
         yield dataclasses.replace(state, stop_reason=None)
         if self._stop:  # asked to stop while the caller had the held attempt's last state: end on it
             yield dataclasses.replace(state, stop_reason="stopped")
             return
         self._run_restore(drag, start_state)
-        for k, state in enumerate(self._attempt(config.replace(hold_weight=0.0), drag, start, stop, encoder, t0,
+        for k, state in enumerate(self._attempt(config.replace(hold_weight=0.0, far_metric=0.0), drag, start, stop, encoder, t0,
                                                 meshes)):
             if k == 0 and state.stop_reason is None:
                 continue  # the run's first shape again, shown by the next state's step from it
@@ -826,8 +839,15 @@ class EditSession:
         dev = self.device
         param = self._ws_geo[:, start:stop].clone().requires_grad_(True)
         prefix, suffix = self._ws_geo[:, :start], self._ws_geo[:, stop:]
-        opt = torch.optim.Adam([param], lr=config.lr)
-        opt_shove = torch.optim.Adam([param], lr=config.shove_lr) if (config.structure or config.semantic) else None
+        # the far-field metric (EditConfig.far_metric): both steps' gradients filtered by it, and an Adam that
+        # keeps the filtered direction
+        metric = self._far_metric(drag, config) if config.structure and config.far_metric > 0 else None
+        adam = torch.optim.Adam if metric is None else ScalarAdam
+        opt = adam([param], lr=config.lr)
+        opt_shove = adam([param], lr=config.shove_lr) if (config.structure or config.semantic) else None
+
+        def filtered(grad):
+            return grad if metric is None else (metric @ grad.reshape(-1)).reshape(grad.shape)
 
         def ws_geo_now():
             return torch.cat([prefix, param, suffix], 1)
@@ -921,6 +941,8 @@ class EditSession:
                 with self._phase("backward"):
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
+                    if metric is not None:
+                        param.grad = filtered(param.grad)
                 with self._phase("optimiser"):
                     opt.step()
                 del planes_geo, loss
@@ -951,7 +973,7 @@ class EditSession:
                                                      else config.w_keep * keep_loss)
                         with self._phase("optimiser"):
                             opt_shove.zero_grad(set_to_none=True)
-                            param.grad = grad
+                            param.grad = filtered(grad)
                             opt_shove.step()
                     else:
                         shove = ws_geo.new_zeros(())
@@ -963,6 +985,8 @@ class EditSession:
                         if shove.requires_grad:
                             with self._phase("backward"):
                                 shove.backward()
+                                if metric is not None:
+                                    param.grad = filtered(param.grad)
                             with self._phase("optimiser"):
                                 opt_shove.step()
                         del shove
@@ -1175,6 +1199,16 @@ class EditSession:
         """The far-field hold (``EditConfig.hold_weight``): the ramp-weighted mean |S - S_0| over the hold lattice,
         S decoded from ``planes_geo`` with ``ws_geo`` (gradients reach both), S_0 from the drag's first shape."""
         g = self.generator
+        lattice, s0, r = self._hold_setup(drag, config)
+        if r.numel() == 0:
+            return planes_geo.new_zeros(())
+        s = g.sdf_from_features(ws_geo, g.sample_features(planes_geo, lattice))[0].reshape(s0.shape)
+        return (r * (s - s0).abs().mean(1)).sum() / r.sum()
+
+    def _hold_setup(self, drag: _Drag, config: EditConfig):
+        """The far-field lattice of the hold and the metric: (lattice points, their SDF on the first shape as
+        (points, lattice size), each point's ramp weight r > 0)."""
+        g = self.generator
         key = ("hold", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
                config.structure_patch_spacing)
         if drag.setup.get("hold_key") != key:
@@ -1192,11 +1226,57 @@ class EditSession:
                 s0 = g.sdf_from_features(drag.ws_geo0, f0)[0].reshape(pts.shape[0], offs.shape[0])
             drag.setup["hold"] = (lattice, s0, r)
             drag.setup["hold_key"] = key
-        lattice, s0, r = drag.setup["hold"]
-        if r.numel() == 0:
-            return planes_geo.new_zeros(())
-        s = g.sdf_from_features(ws_geo, g.sample_features(planes_geo, lattice))[0].reshape(s0.shape)
-        return (r * (s - s0).abs().mean(1)).sum() / r.sum()
+        return drag.setup["hold"]
+
+    def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3) -> torch.Tensor:
+        """J of the far-field metric (``EditConfig.far_metric``) for the current drag at the current latent:
+        (lattice points x their lattice, optimised latent coordinates), the far-field SDF weighted by the square
+        root of each point's ramp, by forward differences of ``step`` (one generator pass per coordinate)."""
+        if self._drag is None:
+            raise EditError("far_jacobian needs a drag: call set_drag first")
+        return self._far_jacobian(self._drag, config or EditConfig(), step)
+
+    def _far_jacobian(self, drag: _Drag, config: EditConfig, step: float = 1e-3) -> torch.Tensor:
+        g = self.generator
+        lattice, s0, r = self._hold_setup(drag, config)
+        w = r.sqrt()[:, None].expand(s0.shape).reshape(-1)
+        start, stop = self._rows(config)
+        ws = self._ws_geo
+        prefix, suffix = ws[:, :start], ws[:, stop:]
+        param = ws[:, start:stop]
+
+        def far(p):
+            wsn = torch.cat([prefix, p, suffix], 1)
+            planes = g.synthesize(wsn, None).geo
+            return g.sdf_from_features(wsn, g.sample_features(planes, lattice))[0].reshape(-1) * w
+
+        with torch.no_grad():
+            base = far(param)
+            flat = param.reshape(-1)
+            cols = []
+            for j in range(flat.numel()):
+                q = flat.clone()
+                q[j] += step
+                cols.append((far(q.reshape(param.shape)) - base) / step)
+        return torch.stack(cols, 1) if cols else base.new_zeros((base.numel(), 0))
+
+    def _far_metric(self, drag: _Drag, config: EditConfig) -> torch.Tensor | None:
+        """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``), taken
+        once per drag, at the start of its first run; None where no hold point lies beyond ``hold_radius``."""
+        key = ("metric", config.far_metric, config.hold_points, config.hold_radius, config.seed,
+               config.structure_patch_radius, config.structure_patch_spacing, self._rows(config))
+        if drag.setup.get("metric_key") != key:
+            J = self._far_jacobian(drag, config).double()
+            filt = None
+            if J.shape[0] > 0 and J.shape[1] > 0:
+                lam, vec = torch.linalg.eigh(J.T @ J / J.shape[0])
+                lam = lam.clamp_min(0.0)
+                e = config.far_metric * float(lam.mean())
+                if e > 0:
+                    filt = ((vec * (e / (lam + e))) @ vec.T).to(self._ws_geo.dtype)
+            drag.setup["metric"] = filt
+            drag.setup["metric_key"] = key
+        return drag.setup["metric"]
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
         f = self.generator.sample_features(planes_geo, drag.keep_points)[0]
@@ -1376,6 +1456,40 @@ class EditSession:
         step = torch.where(g2 > 1e-12, step * (max_step / norm.clamp_min(1e-12)).clamp(max=1.0), torch.zeros_like(step))
         wanted = (sdf.detach() - level).abs() / g2[:, 0].sqrt().clamp_min(1e-6)
         return p + step, (wanted - step.norm(dim=1)).clamp(0.0, 1.0)
+
+
+class ScalarAdam:
+    """Adam with one second moment for the whole tensor (the mean of the squared gradient's entries) instead of one
+    per coordinate, so a step is the bias-corrected first moment scaled by one number: it keeps the direction of the
+    gradient it is given (per-coordinate Adam's first step is lr sign(g), whatever g's direction). The far-field
+    metric's optimiser (``EditConfig.far_metric``); the interface of ``torch.optim.Adam`` that the loop uses
+    (``param_groups[0]["lr"]``, ``zero_grad``, ``step``)."""
+
+    def __init__(self, params, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        params = list(params)
+        if len(params) != 1:
+            raise ValueError(f"ScalarAdam optimises one tensor, got {len(params)}")
+        self.param = params[0]
+        self.param_groups = [{"params": params, "lr": lr}]
+        self.betas, self.eps, self.t = betas, eps, 0
+        self.m = torch.zeros_like(self.param)
+        self.v = self.param.new_zeros(())
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.param.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        g = self.param.grad
+        if g is None:
+            return
+        b1, b2 = self.betas
+        self.t += 1
+        self.m.mul_(b1).add_(g, alpha=1.0 - b1)
+        self.v.mul_(b2).add_(g.pow(2).mean(), alpha=1.0 - b2)
+        m_hat = self.m / (1.0 - b1 ** self.t)
+        v_hat = self.v / (1.0 - b2 ** self.t)
+        self.param.sub_(self.param_groups[0]["lr"] * m_hat / (v_hat.sqrt() + self.eps))
 
 
 def balanced_gradient(terms, param: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:

@@ -87,12 +87,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="tow3d (default) or the Drag3D baseline; the ablations are structure-only, semantic-only")
     p.add_argument("--no-structure", action="store_true", help="turn the structure adaption module off")
     p.add_argument("--no-hold", action="store_true",
-                   help="turn the far-field hold off (hold_weight 0): for an edit meant to change the whole shape "
-                        "(taller, longer legs), which the hold would block until its retry")
+                   help="turn the far-field hold and metric off (hold_weight 0, far_metric 0): for an edit meant to "
+                        "change the whole shape (taller, longer legs), which they would block until their retry")
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
     p.add_argument("--max-iters", type=int, default=None,
-                   help="iteration limit (default 200; with the far-field hold on, a drag that has not reached its "
-                        "targets by then starts again without it for as many more)")
+                   help="iteration limit (default 200; with the far-field hold or metric on, a drag that has not "
+                        "reached its targets by then starts again without them for as many more)")
     p.add_argument("--lr", type=float, default=None,
                    help="Adam learning rate the drag step starts at (default 2e-3; it rises up to lr_max = 8e-3 "
                         "when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")
@@ -187,6 +187,7 @@ def edit_main(argv) -> int:
     kw = _parse_set(p, args.set, kw)
     if args.no_hold:
         kw["hold_weight"] = 0.0
+        kw["far_metric"] = 0.0
     if "rows" in kw and isinstance(kw["rows"], list):
         kw["rows"] = tuple(kw["rows"])
     try:
@@ -275,8 +276,8 @@ def edit_main(argv) -> int:
                 first = state if first is None else first
                 last = state
                 if state.restarted:
-                    msg = (f"the far-field hold kept the drag from its targets in {config.max_iters} iterations: "
-                           f"starting again from the first shape without it (hold_retry)")
+                    msg = (f"the far-field hold and metric kept the drag from its targets in {config.max_iters} "
+                           f"iterations: starting again from the first shape without them (hold_retry)")
                     if bar is not None:
                         bar.total += config.max_iters
                         bar.write(msg)
