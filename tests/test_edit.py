@@ -308,7 +308,8 @@ def test_scalar_adam_against_reference():
         ScalarAdam([q, p], lr=0.1)
 
 
-METRIC = dict(rows=(12, None), hold_points=48, w_sem=0.0)  # 4 optimised rows: a Jacobian of 256 columns
+# the far-field metric on, with 4 optimised rows (a Jacobian of 256 columns, quicker to take)
+METRIC = dict(rows=(12, None), hold_points=48, w_sem=0.0, far_metric=0.1)
 
 
 def test_far_jacobian_against_autograd(chair):
@@ -340,6 +341,9 @@ def test_far_jacobian_against_autograd(chair):
         assert float((fd - vjp.reshape(-1).double()).norm() / vjp.norm()) < 0.03
     with pytest.raises(EditError, match=r"^far_jacobian needs a drag: call set_drag first$"):
         EditSession(chair, seed=3).far_jacobian(cfg)
+    # a hold radius that covers the whole shape leaves no far field: no metric, per-coordinate Adam
+    wide = cfg.replace(hold_radius=5.0)
+    assert s.far_jacobian(wide).shape == (0, J.shape[1]) and s._far_metric(drag, wide) is None
 
 
 def test_far_metric_filters_the_drag_step(chair):
@@ -385,10 +389,11 @@ def test_far_metric_keeps_the_far_field(chair):
         cfg = {**FAST, "hold_points": 48, "w_sem": 0.0, "hold_weight": 0.0, "hold_retry": False, **kw}
         return s, _run(s, config_for_method(method, max_iters=16, **cfg))
 
-    d3, _ = run("drag3d")
+    assert EditConfig().far_metric == 0.0  # (an option, off by default)
+    d3, _ = run("drag3d", far_metric=0.1)
     assert "metric_key" not in d3._drag.setup
-    metric, m_states = run("structure-only")
-    free, f_states = run("structure-only", far_metric=0.0)
+    metric, m_states = run("structure-only", far_metric=0.1)
+    free, f_states = run("structure-only")
     ref = config_for_method("structure-only", **{**FAST, "hold_points": 48})
     far_metric, _ = _hold_reference(metric, ref, metric._ws_geo)
     far_free, _ = _hold_reference(free, ref, free._ws_geo)

@@ -87,11 +87,11 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: the hold's retry)" in text
     # --no-hold: the hold and the metric off, so no retry
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png", "--no-hold",
-                    "--set", "n_structure=32"))
+                    "--set", "n_structure=32", "--set", "far_metric=0.1"))
     text = capsys.readouterr().out
     tl = read_timeline(out)
     assert rc == 0 and tl.frames == [0, 1, 2] and tl.config["hold_weight"] == 0.0 and "hold_retry" not in text
-    assert tl.config["far_metric"] == 0.0
+    assert tl.config["far_metric"] == 0.0  # --no-hold turns the metric off too
     assert "stopped at --max-iters 2 before" in text
 
 

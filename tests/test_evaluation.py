@@ -373,6 +373,10 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert digests(hold_weight=0.0, hold_radius=0.2, hold_decay=1.0) == off
     assert [a == b for a, b in zip(digests(**on_cfg, hold_radius=0.2), on)] == [True, False, True, False]
     assert (list(both.values()) == on) == (real_config().hold_weight != 0.0)
+    # the far-field metric likewise: the structure module's, and left out of every digest while it is 0 (off, the
+    # default), so adding it kept every earlier entry
+    assert real_config().far_metric == 0.0
+    assert [a == b for a, b in zip(digests(far_metric=0.1), both.values())] == [True, False, True, False]
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
     assert digest("drag3d") == was
 

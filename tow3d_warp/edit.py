@@ -229,8 +229,10 @@ class EditConfig:
             direction of the latent that leaves the far field as it is passes unchanged, one that moves it is
             scaled down by ``e / (lambda + e)``. The steps then use Adam with one second moment for the whole
             tensor (``ScalarAdam``), which keeps that direction (per-coordinate Adam would undo it). Only with
-            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag; 0 turns it off
-            (Adam on the plain gradients, ToW3D as the paper has it).
+            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. 0 (the default) turns
+            it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (about
+            +1 dB PSNR over the hold alone on the drags run so far, with more iterations and some Hausdorff
+            distances up), kept as an option until the whole suite has been run with it.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -287,7 +289,7 @@ class EditConfig:
     hold_points: int = 512
     hold_decay: float = 0.5
     hold_retry: bool = True
-    far_metric: float = 0.1
+    far_metric: float = 0.0
     n_views: int = 6
     view_resolution: int = 128
     view_radius: float = 1.6
@@ -808,8 +810,8 @@ class EditSession:
             yield dataclasses.replace(state, stop_reason="stopped")
             return
         self._run_restore(drag, start_state)
-        for k, state in enumerate(self._attempt(config.replace(hold_weight=0.0, far_metric=0.0), drag, start, stop, encoder, t0,
-                                                meshes)):
+        free = config.replace(hold_weight=0.0, far_metric=0.0)
+        for k, state in enumerate(self._attempt(free, drag, start, stop, encoder, t0, meshes)):
             if k == 0 and state.stop_reason is None:
                 continue  # the run's first shape again, shown by the next state's step from it
             yield dataclasses.replace(state, restarted=True) if k == 1 else state
@@ -1244,6 +1246,8 @@ class EditSession:
         ws = self._ws_geo
         prefix, suffix = ws[:, :start], ws[:, stop:]
         param = ws[:, start:stop]
+        if r.numel() == 0:  # no point beyond hold_radius of the drag: no far field
+            return ws.new_zeros((0, param.numel()))
 
         def far(p):
             wsn = torch.cat([prefix, p, suffix], 1)

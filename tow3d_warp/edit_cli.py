@@ -266,6 +266,12 @@ def edit_main(argv) -> int:
 
         bar = tqdm(total=config.max_iters, desc=f"{config.method} {name}#{seed}", unit="it", leave=True,
                    dynamic_ncols=True)
+    if config.structure and config.far_metric > 0:  # its Jacobian comes before the first step (docs/EDITING.md)
+        msg = "taking the far-field metric's Jacobian (one generator pass per optimised latent coordinate) ..."
+        if bar is not None:
+            bar.write(msg)
+        else:
+            print(msg)
     first = last = None
     t0 = time.perf_counter()
     status = EXIT_OK

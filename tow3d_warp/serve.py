@@ -702,8 +702,8 @@ class EditorServer:
                     self.history = []
             self._run_index += 1
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
-                          + (", and as many more without the far-field hold and metric if they keep the drag from its targets"
-                             if config.hold_retries else "") + ") ...")
+                          + (", and as many more without the far-field hold and metric if they keep the drag from "
+                             "its targets" if config.hold_retries else "") + ") ...")
             first_it = t_first = None
             for state in session.run(config):
                 # run() clears the session's stop flag when it starts: repeat a Stop that came before that
@@ -1150,6 +1150,9 @@ class EditorServer:
             # 0: off (ToW3D as the paper has it); held edits that do not reach their targets start again without it
             g["hold_weight"] = gui.add_number("Far-field hold", initial_value=float(base.hold_weight), min=0.0,
                                               max=1000.0, step=1.0)
+            # 0: off; on, a new drag first takes the far field's Jacobian (about 10 s on a 2-core CPU)
+            g["far_metric"] = gui.add_number("Far-field metric", initial_value=float(base.far_metric), min=0.0,
+                                             max=100.0, step=0.01)
             g["n_views"] = gui.add_number("Semantic views", initial_value=int(base.n_views), min=1, max=24, step=1)
             g["n_structure"] = gui.add_number("Structure points", initial_value=int(base.n_structure), min=8,
                                               max=4096, step=1)
@@ -1185,12 +1188,12 @@ class EditorServer:
             vals = {"method": label_to_method.get(g["method"].value, "tow3d")}
             for k in ("max_iters", "n_views", "n_structure"):
                 vals[k] = int(round(g[k].value))
-            for k in ("lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight"):
+            for k in ("lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight", "far_metric"):
                 vals[k] = float(g[k].value)
             self.set_config(**vals)
 
         for k in ("method", "max_iters", "lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight",
-                  "n_views", "n_structure"):
+                  "far_metric", "n_views", "n_structure"):
             g[k].on_update(sync_config)
         sync_config()
 

@@ -116,13 +116,14 @@ def _defaults_note(digest) -> str:
 
 # EditConfig fields that only some methods read, left out of the other methods' digests: a change of one of them
 # (or its addition) does not invalidate the entries of methods that never read it. shove_balance combines the
-# shove's two terms, which only ToW3D has; the far-field hold (hold_*) belongs to the structure module.
+# shove's two terms, which only ToW3D has; the far-field hold (hold_*) and metric (far_metric) belong to the
+# structure module.
 METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",), "far_metric": ("tow3d", "structure-only"),
                       **{f"hold_{k}": ("tow3d", "structure-only")
                          for k in ("weight", "radius", "points", "decay", "retry")}}
 # Fields that do nothing while a switch has its off value, left out of every digest then (so adding an option that
 # is off by default does not invalidate earlier entries): prefix -> (switch, off value).
-INERT_UNLESS = {"hold_": ("hold_weight", 0.0)}
+INERT_UNLESS = {"hold_": ("hold_weight", 0.0), "far_metric": ("far_metric", 0.0)}
 
 
 def edit_defaults_digest(method: str) -> str:
