@@ -230,8 +230,8 @@ class EditConfig:
             scaled down by ``e / (lambda + e)``. The steps then use Adam with one second moment for the whole
             tensor (``ScalarAdam``), which keeps that direction (per-coordinate Adam would undo it). Only with
             ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. 0 (the default) turns
-            it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (about
-            +1 dB PSNR over the hold alone on the drags run so far, with more iterations and some Hausdorff
+            it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (+0.5 to
+            +1.2 dB PSNR over the hold alone on the drags run so far, with more iterations and some Hausdorff
             distances up), kept as an option until the whole suite has been run with it.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
