@@ -420,6 +420,10 @@ def test_hold_retry_starts_again_without_the_hold(chair):
 
     assert cfg.hold_retries and config_for_method("tow3d").hold_retries  # (on by default)
     assert cfg.replace(hold_weight=0.0, far_metric=0.1).hold_retries  # the metric alone retries too (below)
+    assert [c.far_field_terms for c in (cfg, cfg.replace(hold_weight=0.0, far_metric=0.1),
+                                        cfg.replace(far_metric=0.1), cfg.replace(hold_weight=0.0),
+                                        config_for_method("drag3d", far_metric=0.1))] == [
+        "far-field hold", "far-field metric", "far-field hold and metric", "", ""]
     assert not any(c.hold_retries for c in (config_for_method("drag3d"), config_for_method("semantic-only"),
                                             cfg.replace(hold_weight=0.0), cfg.replace(hold_retry=False),
                                             cfg.replace(max_iters=0)))

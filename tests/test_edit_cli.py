@@ -82,8 +82,8 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 0, text
     assert read_timeline(out).frames == list(range(5))
-    assert ("the far-field hold and metric kept the drag from its targets in 2 iterations: starting again from "
-            "the first shape without them (hold_retry)") in text
+    assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
+            "shape without it (hold_retry)") in text
     assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: the hold's retry)" in text
     # --no-hold: the hold and the metric off, so no retry
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png", "--no-hold",

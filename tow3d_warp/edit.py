@@ -373,6 +373,13 @@ class EditConfig:
                 and self.max_iters > 0)
 
     @property
+    def far_field_terms(self) -> str:
+        """What the retry drops, for messages: "far-field hold", "far-field metric", "far-field hold and metric"
+        (those of the two that are on; "" with neither)."""
+        on = [n for n, v in (("hold", self.hold_weight), ("metric", self.far_metric)) if self.structure and v > 0]
+        return f"far-field {' and '.join(on)}" if on else ""
+
+    @property
     def method(self) -> str:
         """The paper's name for this variant: tow3d, drag3d, structure-only or semantic-only."""
         return {(True, True): "tow3d", (False, False): "drag3d", (True, False): "structure-only",

@@ -282,8 +282,9 @@ def edit_main(argv) -> int:
                 first = state if first is None else first
                 last = state
                 if state.restarted:
-                    msg = (f"the far-field hold and metric kept the drag from its targets in {config.max_iters} "
-                           f"iterations: starting again from the first shape without them (hold_retry)")
+                    them = "them" if " and " in config.far_field_terms else "it"
+                    msg = (f"the {config.far_field_terms} kept the drag from its targets in {config.max_iters} "
+                           f"iterations: starting again from the first shape without {them} (hold_retry)")
                     if bar is not None:
                         bar.total += config.max_iters
                         bar.write(msg)

@@ -702,7 +702,7 @@ class EditorServer:
                     self.history = []
             self._run_index += 1
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
-                          + (", and as many more without the far-field hold and metric if they keep the drag from "
+                          + (f", and as many more without the {config.far_field_terms} if it keeps the drag from "
                              "its targets" if config.hold_retries else "") + ") ...")
             first_it = t_first = None
             for state in session.run(config):
@@ -713,9 +713,9 @@ class EditorServer:
                     first_it, t_first = state.iteration, time.perf_counter()
                 last = state
                 if state.restarted:
-                    self._message(f"the far-field hold and metric kept the drag from its targets in "
+                    self._message(f"the {config.far_field_terms} kept the drag from its targets in "
                                   f"{config.max_iters} iterations: starting this run again from where it started, "
-                                  f"without them")
+                                  f"without {'them' if ' and ' in config.far_field_terms else 'it'}")
                 self._record(state, first_it, time.perf_counter() - t_first)
         except EditError as exc:
             self._message(str(exc), "error", client)
