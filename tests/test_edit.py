@@ -9,7 +9,7 @@ import torch
 import trimesh
 
 from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, ScalarAdam, balanced_gradient,
-                             boosted_lr, config_for_method, pace_short)
+                             boosted_lr, config_for_method, pace_short, retry_configs, retry_message)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -462,11 +462,24 @@ def test_hold_retry_starts_again_without_the_hold(chair):
     assert torch.equal(seen[-1].handles, states[3].handles) and torch.equal(s.ws[0], off.ws[0])
 
 
-def test_hold_retry_drops_the_far_field_metric_too(chair):
-    """A run with the far-field metric (and the hold) that hits max_iters starts again without both: its second
-    attempt is exactly a run with neither."""
+def test_hold_retry_ladder_with_the_far_field_metric(chair):
+    """A run with the far-field metric and the hold that hits max_iters starts again with the hold alone, and if
+    that hits max_iters too, with neither: each retry is exactly a run with its settings (retry_configs), and the
+    messages name what each one drops."""
     cfg = config_for_method("structure-only", max_iters=2, **{**FAST, **METRIC, "hold_weight": 200.0,
                                                                  "hold_decay": 1.0})
+    hold_only, free_cfg = cfg.replace(far_metric=0.0), cfg.replace(hold_weight=0.0, far_metric=0.0)
+    assert retry_configs(cfg) == [hold_only, free_cfg] and retry_configs(hold_only) == [free_cfg]
+    assert retry_configs(cfg.replace(hold_weight=0.0)) == [free_cfg] and retry_configs(free_cfg) == []
+    assert retry_message(cfg, 1) == ("the far-field hold and metric kept the drag from its targets in 2 iterations: "
+                                     "starting again from the first shape without the far-field metric (the hold "
+                                     "alone)")
+    assert retry_message(cfg, 2) == ("the far-field hold kept the drag from its targets in 2 iterations: starting "
+                                     "again from the first shape without it")
+    assert retry_message(cfg.replace(hold_weight=0.0), 1, where="here") == (
+        "the far-field metric kept the drag from its targets in 2 iterations: starting again from here without it")
+    with pytest.raises(ValueError, match=r"^a run with this config retries 1 time\(s\), not 2$"):
+        retry_message(hold_only, 2)
 
     def run(config):
         s = EditSession(chair, seed=3)
@@ -476,13 +489,17 @@ def test_hold_retry_drops_the_far_field_metric_too(chair):
 
     both, states = run(cfg)
     assert both._drag.setup["metric"] is not None
-    free, free_states = run(cfg.replace(hold_weight=0.0, far_metric=0.0))
-    assert [st.iteration for st in states] == list(range(5)) and states[3].restarted
-    for a, b in zip(states[3:], free_states[1:]):
+    held, held_states = run(hold_only.replace(hold_retry=False))
+    free, free_states = run(free_cfg)
+    assert [st.iteration for st in states] == list(range(7))
+    assert [st.restarted for st in states] == [False] * 3 + [True, False, True, False]
+    for a, b in zip(states[3:5], held_states[1:]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    for a, b in zip(states[5:], free_states[1:]):
         assert torch.equal(a.handles, b.handles) and a.losses == b.losses
     assert torch.equal(both.ws[0], free.ws[0])
-    # the metric changed the first attempt: not the free run's first steps
-    assert not torch.equal(states[2].handles, free_states[2].handles)
+    # the metric changed the first attempt: not the hold-only run's first steps
+    assert not torch.equal(states[2].handles, held_states[2].handles)
 
 
 def test_hold_retry_restarts_the_run_not_the_drag(chair):

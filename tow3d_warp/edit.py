@@ -217,10 +217,11 @@ class EditConfig:
             fewer large drags; 0 turns it off, ToW3D as the paper has it (docs/METHOD.md has the measurements).
         hold_retry: with the hold or the far-field metric (below) on, a run that hits ``max_iters`` without
             reaching its targets starts again from the shape it started from (for a new drag, its first shape)
-            without either, for up to ``max_iters`` more iterations (so a run can take twice ``max_iters``): they
-            block or slow edits whose intended change is global (taller, longer legs), and these finish without
-            them. The first state of the second attempt has ``restarted`` set. False: the run stops at
-            ``max_iters``.
+            without them, for up to ``max_iters`` more iterations (so a run can take twice ``max_iters``); with
+            both on it starts again with the hold alone first, and then, if that too hits ``max_iters``, without
+            either (``retry_configs``; three times ``max_iters`` at most). They block or slow edits whose intended
+            change is global (taller, longer legs), and these finish without them. The first state of each retry
+            has ``restarted`` set. False: the run stops at ``max_iters``.
         far_metric: the structure module's **far-field metric** (twentieth session; beyond the paper;
             docs/METHOD.md has the measurement). At the start of a drag, J, the Jacobian of the far-field SDF (the
             hold's lattice, each point weighted by the square root of its ramp) with respect to the optimised rows
@@ -374,8 +375,8 @@ class EditConfig:
 
     @property
     def far_field_terms(self) -> str:
-        """What the retry drops, for messages: "far-field hold", "far-field metric", "far-field hold and metric"
-        (those of the two that are on; "" with neither)."""
+        """The far-field terms that are on, for messages: "far-field hold", "far-field metric", "far-field hold and
+        metric" ("" with neither)."""
         on = [n for n, v in (("hold", self.hold_weight), ("metric", self.far_metric)) if self.structure and v > 0]
         return f"far-field {' and '.join(on)}" if on else ""
 
@@ -798,30 +799,34 @@ class EditSession:
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
              meshes: bool = True):
         """One run: the attempt with the config; with the far-field hold or metric on and ``hold_retry``, an attempt
-        that hits ``max_iters`` is followed by a second one, without either, from the shape this run started from."""
-        retry = config.hold_retries
-        if retry:
+        that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the hold alone, then neither;
+        or neither), from the shape this run started from."""
+        attempts = [config] + (retry_configs(config) if config.hold_retries else [])
+        if len(attempts) > 1:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
-        start_state = self._run_start(drag) if retry else None
+        start_state = self._run_start(drag) if len(attempts) > 1 else None
         state = None
-        for state in self._attempt(config, drag, start, stop, encoder, t0, meshes):
-            if retry and state.stop_reason == "max_iters" and not self._stop:
-                break
-            yield state
-        else:
-            return
-        # the held drag did not reach its targets: the hold (or the metric) kept a far field that this drag needs to
-        # move. Start this run again without either (ToW3D as the paper has it), with max_iters more.
-        yield dataclasses.replace(state, stop_reason=None)
-        if self._stop:  # asked to stop while the caller had the held attempt's last state: end on it
-            yield dataclasses.replace(state, stop_reason="stopped")
-            return
-        self._run_restore(drag, start_state)
-        free = config.replace(hold_weight=0.0, far_metric=0.0)
-        for k, state in enumerate(self._attempt(free, drag, start, stop, encoder, t0, meshes)):
-            if k == 0 and state.stop_reason is None:
-                continue  # the run's first shape again, shown by the next state's step from it
-            yield dataclasses.replace(state, restarted=True) if k == 1 else state
+        for n, cfg in enumerate(attempts):
+            if n > 0:
+                # the drag did not reach its targets: the hold (or the metric) kept a far field that it needs to
+                # move. Start this run again with less of them (in the end ToW3D as the paper has it).
+                yield dataclasses.replace(state, stop_reason=None)
+                if self._stop:  # asked to stop while the caller had the last attempt's last state: end on it
+                    yield dataclasses.replace(state, stop_reason="stopped")
+                    return
+                self._run_restore(drag, start_state)
+            last_attempt = n == len(attempts) - 1
+            for k, st in enumerate(self._attempt(cfg, drag, start, stop, encoder, t0, meshes)):
+                if n > 0 and k == 0 and st.stop_reason is None:
+                    continue  # the run's first shape again, shown by the next state's step from it
+                if n > 0 and k == 1:
+                    st = dataclasses.replace(st, restarted=True)
+                if not last_attempt and st.stop_reason == "max_iters" and not self._stop:
+                    state = st
+                    break
+                yield st
+            else:
+                return
 
     def _run_start(self, drag: "_Drag") -> tuple:
         """What the hold's retry restores: the latent, the tracked handles (and their surface gap), the tracked
@@ -1501,6 +1506,39 @@ class ScalarAdam:
         m_hat = self.m / (1.0 - b1 ** self.t)
         v_hat = self.v / (1.0 - b2 ** self.t)
         self.param.sub_(self.param_groups[0]["lr"] * m_hat / (v_hat.sqrt() + self.eps))
+
+
+def retry_configs(config: EditConfig) -> list[EditConfig]:
+    """The attempts that follow a run that hits ``max_iters`` (``EditConfig.hold_retry``), in order: with both the
+    far-field hold and the metric on, the hold alone, then neither; with one of them, neither. Empty when the config
+    does not retry (``EditConfig.hold_retries``)."""
+    if not config.hold_retries:
+        return []
+    free = config.replace(hold_weight=0.0, far_metric=0.0)
+    if config.hold_weight > 0 and config.far_metric > 0:
+        return [config.replace(far_metric=0.0), free]
+    return [free]
+
+
+def retry_message(config: EditConfig, n: int, where: str = "the first shape") -> str:
+    """The message for the n-th retry (1, 2) of a run with ``config``: what kept the drag from its targets and what
+    the next attempt starts without, e.g. "the far-field hold kept the drag from its targets in 200 iterations:
+    starting again from the first shape without it"."""
+    steps = retry_configs(config)
+    if not 1 <= n <= len(steps):
+        raise ValueError(f"a run with this config retries {len(steps)} time(s), not {n}")
+    before, after = (config if n == 1 else steps[n - 2]), steps[n - 1]
+    dropped = [w for w, a, b in (("hold", before.hold_weight, after.hold_weight),
+                                 ("metric", before.far_metric, after.far_metric)) if a > 0 and b == 0]
+    n_on = 1 + before.far_field_terms.count(" and ")
+    if len(dropped) == n_on:  # everything that was on
+        without = "it" if n_on == 1 else "them"
+    else:
+        without = f"the far-field {' and '.join(dropped)}"
+    if after.hold_weight > 0:
+        without += " (the hold alone)"
+    return (f"the {before.far_field_terms} kept the drag from its targets in {config.max_iters} iterations: starting "
+            f"again from {where} without {without}")
 
 
 def balanced_gradient(terms, param: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:

@@ -230,7 +230,7 @@ def edit_main(argv) -> int:
     except ModelFileError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    from .edit import EditSession
+    from .edit import EditSession, retry_message
 
     encoder = None
     if config.semantic:
@@ -273,6 +273,7 @@ def edit_main(argv) -> int:
         else:
             print(msg)
     first = last = None
+    n_retry = 0
     t0 = time.perf_counter()
     status = EXIT_OK
     try:
@@ -282,9 +283,8 @@ def edit_main(argv) -> int:
                 first = state if first is None else first
                 last = state
                 if state.restarted:
-                    them = "them" if " and " in config.far_field_terms else "it"
-                    msg = (f"the {config.far_field_terms} kept the drag from its targets in {config.max_iters} "
-                           f"iterations: starting again from the first shape without {them} (hold_retry)")
+                    n_retry += 1
+                    msg = f"{retry_message(config, n_retry)} (hold_retry)"
                     if bar is not None:
                         bar.total += config.max_iters
                         bar.write(msg)
@@ -333,7 +333,8 @@ def edit_main(argv) -> int:
     if status == EXIT_INTERRUPTED:
         print(f"{prog}: interrupted; the stage holds the {n_it + 1} finished frames", file=sys.stderr)
     elif not reached:
-        limit = f"--max-iters {config.max_iters}" + (" (twice: the hold's retry)" if n_it > config.max_iters else "")
+        times = "twice" if n_retry == 1 else f"{n_retry + 1} times"
+        limit = f"--max-iters {config.max_iters}" + (f" ({times}: the hold's retry)" if n_retry else "")
         print(f"  stopped at {limit} before the stop distance {config.stop_distance:g} "
               f"(largest distance {last.max_distance:.4f})")
     else:

@@ -679,7 +679,7 @@ class EditorServer:
     # ---- run
 
     def _job_run(self, config, client) -> None:
-        from .edit import EditError
+        from .edit import EditError, retry_configs, retry_message
 
         session = self._session
         with self._lock:
@@ -702,9 +702,11 @@ class EditorServer:
                     self.history = []
             self._run_index += 1
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
-                          + (f", and as many more without the {config.far_field_terms} if it keeps the drag from "
-                             "its targets" if config.hold_retries else "") + ") ...")
+                          + (f", and {'twice ' if len(retry_configs(config)) == 2 else ''}as many more with less "
+                             f"of the {config.far_field_terms} if it keeps the drag from its targets"
+                             if config.hold_retries else "") + ") ...")
             first_it = t_first = None
+            n_retry = 0
             for state in session.run(config):
                 # run() clears the session's stop flag when it starts: repeat a Stop that came before that
                 if self._stopping.is_set() or self._stop_requested:
@@ -713,9 +715,8 @@ class EditorServer:
                     first_it, t_first = state.iteration, time.perf_counter()
                 last = state
                 if state.restarted:
-                    self._message(f"the {config.far_field_terms} kept the drag from its targets in "
-                                  f"{config.max_iters} iterations: starting this run again from where it started, "
-                                  f"without {'them' if ' and ' in config.far_field_terms else 'it'}")
+                    n_retry += 1
+                    self._message(retry_message(config, n_retry, where="where this run started"))
                 self._record(state, first_it, time.perf_counter() - t_first)
         except EditError as exc:
             self._message(str(exc), "error", client)

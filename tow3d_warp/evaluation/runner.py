@@ -21,7 +21,7 @@ Per entry, beside results.json:
 
 An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
 within ``stop_distance``, the engine's stop rule), hold_retry_at (the iteration after which the far-field hold's
-retry started the drag again from its first shape without the hold, or None), initial/final handle-target
+first retry started the drag again from its first shape, ``edit.retry_configs``, or None), initial/final handle-target
 distances, the distance from each target to the edited surface (independent of the tracker), wall time of the edit
 (the engine's loop, model and encoder loading excluded) and of the metrics, the image metrics (per view and mean),
 the mesh metrics against the original mesh, statistics of the edited mesh, and for ground-truth tasks the
@@ -479,14 +479,16 @@ class _Runner:
         try:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
-            retried = None  # the iteration after which the hold's retry started again (EditConfig.hold_retry)
+            retried = None  # the iteration after which the hold's (first) retry started again (EditConfig.hold_retry)
+            n_retry = 0
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
                 if state.restarted:
-                    retried = state.iteration - 1
+                    retried = state.iteration - 1 if retried is None else retried
+                    n_retry += 1
                 if bar is not None:
-                    limit = cfg.max_iters * (2 if retried is not None else 1)  # the hold's retry: as many more
+                    limit = cfg.max_iters * (1 + n_retry)  # each of the hold's retries: as many more
                     bar.set_postfix_str(f"it {state.iteration}/{limit} dist {state.max_distance:.4f}",
                                         refresh=False)
                     bar.refresh()
