@@ -9,7 +9,8 @@ import torch
 import trimesh
 
 from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, ScalarAdam, balanced_gradient,
-                             boosted_lr, config_for_method, pace_short, retry_configs, retry_message)
+                             boosted_lr, config_for_method, pace_short, retry_configs, retry_message,
+                             retry_plan)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -373,9 +374,17 @@ def test_far_metric_filters_the_drag_step(chair):
     _run(s, cfg)
     delta = (s.ws[0][:, 12:] - ws0[:, 12:]).reshape(-1).double().numpy()
     np.testing.assert_allclose(delta, expected, rtol=0, atol=2e-3 * np.abs(expected).max())
-    # the filter is not the identity: per-coordinate Adam's step (lr sign g) points elsewhere
-    plain = -cfg.lr * np.sign(grad.reshape(-1).numpy())
-    assert np.dot(delta, plain) / (np.linalg.norm(delta) * np.linalg.norm(plain)) < 0.9
+    # the filter is not the identity: the unfiltered step (along -g) and per-coordinate Adam's (-lr sign g) point
+    # elsewhere
+    for plain in (-grad.reshape(-1).double().numpy(), -np.sign(grad.reshape(-1).numpy())):
+        assert np.dot(delta, plain) / (np.linalg.norm(delta) * np.linalg.norm(plain)) < 0.9
+    # another far_metric reuses the drag's Jacobian (only e changes): no second set of generator passes
+    calls = []
+    s._far_jacobian = lambda *a, **k: calls.append(1)
+    f2 = s._far_metric(s._drag, cfg.replace(far_metric=1.0)).double().numpy()
+    e2 = 1.0 * np.trace(B) / B.shape[0]
+    np.testing.assert_allclose(f2, e2 * np.linalg.inv(B + e2 * np.eye(B.shape[0])), atol=1e-5)
+    assert calls == []
 
 
 def test_far_metric_keeps_the_far_field(chair):
@@ -480,6 +489,9 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
         "the far-field metric kept the drag from its targets in 2 iterations: starting again from here without it")
     with pytest.raises(ValueError, match=r"^a run with this config retries 1 time\(s\), not 2$"):
         retry_message(hold_only, 2)
+    assert [retry_plan(c) for c in (cfg, hold_only, cfg.replace(hold_weight=0.0), free_cfg)] == [
+        "without the far-field metric, then without either", "without the far-field hold",
+        "without the far-field metric", ""]
 
     def run(config):
         s = EditSession(chair, seed=3)

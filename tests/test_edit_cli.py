@@ -84,7 +84,7 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert read_timeline(out).frames == list(range(5))
     assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
             "shape without it (hold_retry)") in text
-    assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: the hold's retry)" in text
+    assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: hold_retry)" in text
     # --no-hold: the hold and the metric off, so no retry
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png", "--no-hold",
                     "--set", "n_structure=32", "--set", "far_metric=0.1"))

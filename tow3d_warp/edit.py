@@ -163,7 +163,7 @@ class EditConfig:
         shove_lr: Adam learning rate of the shove step (its own Adam; see docs/METHOD.md).
         rows: (start, stop) of the ws_geo rows optimised; stop None = to the end (Drag3D optimises rows 4:,
             freezing the coarsest block). ws_tex is never optimised (the semantic loss protects appearance).
-        max_iters: iteration limit of one run (of each of its two attempts when the hold's retry runs, below).
+        max_iters: iteration limit of one run (of each of its attempts when the hold's retry runs, below).
         stop_distance: the run stops once every tracked handle is this close to its target (paper: 1e-3).
     Drag locally
         step_size, step_min: length of the motion-supervision step d_i: ``step_size``, shortened to the
@@ -368,8 +368,9 @@ class EditConfig:
 
     @property
     def hold_retries(self) -> bool:
-        """Whether a run that hits ``max_iters`` is run again without the far-field hold and metric (``hold_retry``
-        with either on: the structure module and a positive ``hold_weight`` or ``far_metric``)."""
+        """Whether a run that hits ``max_iters`` is run again with less of the far-field hold and metric
+        (``hold_retry`` with either on: the structure module and a positive ``hold_weight`` or ``far_metric``;
+        ``retry_configs``)."""
         return (self.hold_retry and self.structure and (self.hold_weight > 0 or self.far_metric > 0)
                 and self.max_iters > 0)
 
@@ -492,8 +493,9 @@ class IterationState:
     time_s: seconds since the run started; stop_reason: None, "reached", "max_iters" or "stopped";
     lr: the drag step's learning rate used in this iteration (``EditConfig.lr_boost``; None for the first state a
     ``run()`` call yields, the shape it starts from);
-    restarted: True for the first state after the far-field hold's retry (``EditConfig.hold_retry``): the run
-    started again, without the hold, from the shape it started from, and this is its first step.
+    restarted: True for the first state after a retry of the far-field hold or metric (``EditConfig.hold_retry``,
+    ``retry_configs``): the run started again, with less of them, from the shape it started from, and this is its
+    first step.
     """
 
     iteration: int
@@ -770,11 +772,11 @@ class EditSession:
         """Optimise the current drag; yields the state of iteration 0 (the shape as it is) and then one state per
         iteration until every handle is within ``stop_distance`` of its target, ``max_iters`` iterations have
         run in this call, or :meth:`stop` is called (or the caller stops iterating). The last state has a
-        ``stop_reason``. The session keeps the latent of the last finished iteration. With the far-field hold on
-        and ``hold_retry``, a call that hits ``max_iters`` yields that state without a stop reason and starts again
-        without the hold from the shape it started from (up to ``max_iters`` more iterations, numbered on; the
-        first has ``restarted`` set); a stop asked for just then ends it on the held state, yielded once more with
-        ``stop_reason`` "stopped".
+        ``stop_reason``. The session keeps the latent of the last finished iteration. With the far-field hold (or
+        metric) on and ``hold_retry``, an attempt that hits ``max_iters`` yields that state without a stop reason
+        and the call starts again from the shape it started from with the next of ``retry_configs(config)`` (up to
+        ``max_iters`` more iterations each, numbered on; the first state of each has ``restarted`` set); a stop
+        asked for just then ends it on that attempt's state, yielded once more with ``stop_reason`` "stopped".
 
         ``meshes=False`` skips the per-iteration mesh of the states (their ``mesh`` is None, except iteration 0's
         and the last state's): for callers that only need the result, such as the evaluation, it saves one mesh
@@ -801,6 +803,8 @@ class EditSession:
         """One run: the attempt with the config; with the far-field hold or metric on and ``hold_retry``, an attempt
         that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the hold alone, then neither;
         or neither), from the shape this run started from."""
+        if config.structure and config.far_metric > 0 and self._far_metric(drag, config) is None:
+            config = config.replace(far_metric=0.0)  # no far field to filter: the metric would change nothing
         attempts = [config] + (retry_configs(config) if config.hold_retries else [])
         if len(attempts) > 1:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
@@ -1277,22 +1281,33 @@ class EditSession:
         return torch.stack(cols, 1) if cols else base.new_zeros((base.numel(), 0))
 
     def _far_metric(self, drag: _Drag, config: EditConfig) -> torch.Tensor | None:
-        """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``), taken
-        once per drag, at the start of its first run; None where no hold point lies beyond ``hold_radius``."""
-        key = ("metric", config.far_metric, config.hold_points, config.hold_radius, config.seed,
-               config.structure_patch_radius, config.structure_patch_spacing, self._rows(config))
+        """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``). J is
+        taken once per drag (and far field: hold points, radius, rows), at the start of the first run that uses the
+        metric (for a new drag, its first shape); another ``far_metric`` only changes ``e``. None where no hold point
+        lies beyond ``hold_radius`` (or J is 0)."""
+        key = ("metric", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
+               config.structure_patch_spacing, self._rows(config))
         if drag.setup.get("metric_key") != key:
             J = self._far_jacobian(drag, config).double()
-            filt = None
+            eig = None
             if J.shape[0] > 0 and J.shape[1] > 0:
                 lam, vec = torch.linalg.eigh(J.T @ J / J.shape[0])
-                lam = lam.clamp_min(0.0)
+                eig = (lam.clamp_min(0.0), vec)
+            drag.setup["metric_eig"] = eig
+            drag.setup["metric_key"] = key
+            drag.setup.pop("metric_filter", None)
+        eig = drag.setup["metric_eig"]
+        cached = drag.setup.get("metric_filter")
+        if cached is None or cached[0] != config.far_metric:
+            filt = None
+            if eig is not None:
+                lam, vec = eig
                 e = config.far_metric * float(lam.mean())
                 if e > 0:
                     filt = ((vec * (e / (lam + e))) @ vec.T).to(self._ws_geo.dtype)
-            drag.setup["metric"] = filt
-            drag.setup["metric_key"] = key
-        return drag.setup["metric"]
+            drag.setup["metric_filter"] = cached = (config.far_metric, filt)
+        drag.setup["metric"] = cached[1]
+        return cached[1]
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
         f = self.generator.sample_features(planes_geo, drag.keep_points)[0]
@@ -1518,6 +1533,17 @@ def retry_configs(config: EditConfig) -> list[EditConfig]:
     if config.hold_weight > 0 and config.far_metric > 0:
         return [config.replace(far_metric=0.0), free]
     return [free]
+
+
+def retry_plan(config: EditConfig) -> str:
+    """The retries of ``config`` in words, for messages: "without the far-field metric, then without either",
+    "without the far-field hold", ... ("" when it does not retry)."""
+    steps = retry_configs(config)
+    if not steps:
+        return ""
+    if len(steps) == 2:
+        return "without the far-field metric, then without either"
+    return f"without the {config.far_field_terms}"
 
 
 def retry_message(config: EditConfig, n: int, where: str = "the first shape") -> str:

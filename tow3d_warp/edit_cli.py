@@ -92,7 +92,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
     p.add_argument("--max-iters", type=int, default=None,
                    help="iteration limit (default 200; with the far-field hold or metric on, a drag that has not "
-                        "reached its targets by then starts again without them for as many more)")
+                        "reached its targets by then starts again without them for as many more; with both on, first "
+                        "with the hold alone)")
     p.add_argument("--lr", type=float, default=None,
                    help="Adam learning rate the drag step starts at (default 2e-3; it rises up to lr_max = 8e-3 "
                         "when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")
@@ -334,7 +335,7 @@ def edit_main(argv) -> int:
         print(f"{prog}: interrupted; the stage holds the {n_it + 1} finished frames", file=sys.stderr)
     elif not reached:
         times = "twice" if n_retry == 1 else f"{n_retry + 1} times"
-        limit = f"--max-iters {config.max_iters}" + (f" ({times}: the hold's retry)" if n_retry else "")
+        limit = f"--max-iters {config.max_iters}" + (f" ({times}: hold_retry)" if n_retry else "")
         print(f"  stopped at {limit} before the stop distance {config.stop_distance:g} "
               f"(largest distance {last.max_distance:.4f})")
     else:

@@ -679,7 +679,7 @@ class EditorServer:
     # ---- run
 
     def _job_run(self, config, client) -> None:
-        from .edit import EditError, retry_configs, retry_message
+        from .edit import EditError, retry_message, retry_plan
 
         session = self._session
         with self._lock:
@@ -702,9 +702,8 @@ class EditorServer:
                     self.history = []
             self._run_index += 1
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
-                          + (f", and {'twice ' if len(retry_configs(config)) == 2 else ''}as many more with less "
-                             f"of the {config.far_field_terms} if it keeps the drag from its targets"
-                             if config.hold_retries else "") + ") ...")
+                          + (f", and as many more {retry_plan(config)} if the {config.far_field_terms} keeps the "
+                             "drag from its targets" if config.hold_retries else "") + ") ...")
             first_it = t_first = None
             n_retry = 0
             for state in session.run(config):
@@ -1151,7 +1150,8 @@ class EditorServer:
             # 0: off (ToW3D as the paper has it); held edits that do not reach their targets start again without it
             g["hold_weight"] = gui.add_number("Far-field hold", initial_value=float(base.hold_weight), min=0.0,
                                               max=1000.0, step=1.0)
-            # 0: off; on, a new drag first takes the far field's Jacobian (about 10 s on a 2-core CPU)
+            # 0: off; on, the first run of a drag with it first takes the far field's Jacobian (about 10 s on a
+            # 2-core CPU)
             g["far_metric"] = gui.add_number("Far-field metric", initial_value=float(base.far_metric), min=0.0,
                                              max=100.0, step=0.01)
             g["n_views"] = gui.add_number("Semantic views", initial_value=int(base.n_views), min=1, max=24, step=1)
