@@ -704,6 +704,9 @@ class EditorServer:
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
                           + (f", and as many more {retry_plan(config)} if the {config.far_field_terms} keeps the "
                              "drag from its targets" if config.hold_retries else "") + ") ...")
+            if config.structure and config.far_metric > 0:
+                self._message("the far-field metric: a drag's first run with it starts by taking its Jacobian (one "
+                              "generator pass per optimised latent coordinate)")
             first_it = t_first = None
             n_retry = 0
             for state in session.run(config):
