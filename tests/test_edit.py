@@ -500,7 +500,7 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
         return s, _run(s, config)
 
     both, states = run(cfg)
-    assert both._drag.setup["metric"] is not None
+    assert both._drag.setup["metric_filter"][1] is not None
     held, held_states = run(hold_only.replace(hold_retry=False))
     free, free_states = run(free_cfg)
     assert [st.iteration for st in states] == list(range(7))

@@ -805,7 +805,7 @@ class EditSession:
         or neither), from the shape this run started from."""
         if config.structure and config.far_metric > 0 and self._far_metric(drag, config) is None:
             config = config.replace(far_metric=0.0)  # no far field to filter: the metric would change nothing
-        attempts = [config] + (retry_configs(config) if config.hold_retries else [])
+        attempts = [config] + retry_configs(config)
         if len(attempts) > 1:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
         start_state = self._run_start(drag) if len(attempts) > 1 else None
@@ -1266,9 +1266,7 @@ class EditSession:
             return ws.new_zeros((0, param.numel()))
 
         def far(p):
-            wsn = torch.cat([prefix, p, suffix], 1)
-            planes = g.synthesize(wsn, None).geo
-            return g.sdf_from_features(wsn, g.sample_features(planes, lattice))[0].reshape(-1) * w
+            return g.sdf(torch.cat([prefix, p, suffix], 1), lattice)[0].reshape(-1) * w
 
         with torch.no_grad():
             base = far(param)
@@ -1306,7 +1304,6 @@ class EditSession:
                 if e > 0:
                     filt = ((vec * (e / (lam + e))) @ vec.T).to(self._ws_geo.dtype)
             drag.setup["metric_filter"] = cached = (config.far_metric, filt)
-        drag.setup["metric"] = cached[1]
         return cached[1]
 
     def _keep_loss(self, drag: _Drag, planes_geo: torch.Tensor) -> torch.Tensor:
@@ -1556,9 +1553,8 @@ def retry_message(config: EditConfig, n: int, where: str = "the first shape") ->
     before, after = (config if n == 1 else steps[n - 2]), steps[n - 1]
     dropped = [w for w, a, b in (("hold", before.hold_weight, after.hold_weight),
                                  ("metric", before.far_metric, after.far_metric)) if a > 0 and b == 0]
-    n_on = 1 + before.far_field_terms.count(" and ")
-    if len(dropped) == n_on:  # everything that was on
-        without = "it" if n_on == 1 else "them"
+    if after.hold_weight == after.far_metric == 0:  # everything that was on
+        without = "it" if len(dropped) == 1 else "them"
     else:
         without = f"the far-field {' and '.join(dropped)}"
     if after.hold_weight > 0:
