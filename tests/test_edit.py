@@ -387,6 +387,37 @@ def test_far_metric_filters_the_drag_step(chair):
     assert calls == []
 
 
+def test_far_metric_jacobian_comes_after_iteration_zero_and_stops(chair, monkeypatch):
+    """The metric's Jacobian is taken after iteration 0 has been yielded (a caller sees the shape before the
+    generator passes), and a stop() asked for during them ends the run on iteration 0 at once, with nothing cached:
+    the next run takes J whole."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    ws0 = s.ws[0].clone()
+    cfg = config_for_method("structure-only", max_iters=1, hold_weight=0.0, hold_retry=False, **{**FAST, **METRIC})
+    run = s.run(cfg, meshes=False)
+    first = next(run)
+    assert (first.iteration, first.stop_reason) == (0, None) and "metric_key" not in s._drag.setup
+    calls = []
+    real = chair.generator.sdf
+
+    def counting(*a, **k):
+        calls.append(1)
+        if len(calls) == 5:
+            s.stop()
+        return real(*a, **k)
+
+    monkeypatch.setattr(chair.generator, "sdf", counting)
+    rest = list(run)
+    assert [(st.iteration, st.stop_reason) for st in rest] == [(0, "stopped")]
+    assert len(calls) == 5  # of the 258 (the lattice's first SDF, the base, 256 columns)
+    assert "metric_key" not in s._drag.setup and torch.equal(s.ws[0], ws0)
+    states = list(s.run(cfg, meshes=False))
+    assert [st.stop_reason for st in states] == [None, "max_iters"] and "metric_key" in s._drag.setup
+    assert len(calls) >= 5 + 257 and not torch.equal(s.ws[0], ws0)
+
+
 def test_far_metric_keeps_the_far_field(chair):
     """The metric is the structure module's (never taken in a Drag3D run); over a few iterations of the same drag
     it leaves the far field (the hold's measure, recomputed from its definition) nearer its first SDF than plain
@@ -1023,7 +1054,10 @@ def test_edit_loop_graphs_match_eager_on_cuda():
         v = s.mesh.verts
         h = v[v[:, 1].argmax()]
         s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
-        states = list(s.run(config_for_method("tow3d", max_iters=4, cuda_graphs=graphs), meshes=False))
+        # hold_retry off: a 4-iteration drag does not finish, and the retry would run 4 more from the first shape
+        # (on an H100, session 21, the loss comparison below then failed: see docs/PERFORMANCE.md, "On an H100")
+        cfg = config_for_method("tow3d", max_iters=4, cuda_graphs=graphs, hold_retry=False)
+        states = list(s.run(cfg, meshes=False))
         runs[graphs] = (s, states)
     (se, eager), (sg, graphed) = runs[False], runs[True]
     assert len(eager) == len(graphed) == 5

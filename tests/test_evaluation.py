@@ -307,6 +307,7 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         retry = method == "tow3d"
         assert e["status"] == "ok" and e["max_iters"] == 2 and e["reached"] is False
         assert e["iterations"] == (4 if retry else 2) and e["hold_retry_at"] == (2 if retry else None)
+        assert e["hold_retries_at"] == ([2] if retry else [])
         assert e["initial_distances"] == pytest.approx([SIZES[e["size"]]], abs=1e-4)
         assert e["final_max_distance"] < e["initial_distances"][0]
         assert e["wall_time_s"] > 0 and len(e["image"]["per_view"]["psnr"]) == 2
@@ -377,6 +378,10 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     # default), so adding it kept every earlier entry
     assert real_config().far_metric == 0.0
     assert [a == b for a, b in zip(digests(far_metric=0.1), both.values())] == [True, False, True, False]
+    # with the hold off but the metric on, the hold's points and radius still count: the metric's far field reads them
+    metric_only = digests(hold_weight=0.0, far_metric=0.1)
+    assert [a == b for a, b in zip(digests(hold_weight=0.0, far_metric=0.1, hold_radius=0.2), metric_only)] == [
+        True, False, True, False]
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
     assert digest("drag3d") == was
 

@@ -55,6 +55,7 @@ __all__ = ["EditConfig", "KeepRegion", "EditSession", "IterationState", "SnapRes
            "config_for_method", "parse_overrides"]
 
 METHODS = ("tow3d", "drag3d", "structure-only", "semantic-only")
+_STOPPED = object()  # what _far_metric returns when stop() ended its Jacobian part-way
 
 
 class EditError(ValueError):
@@ -803,7 +804,7 @@ class EditSession:
         """One run: the attempt with the config; with the far-field hold or metric on and ``hold_retry``, an attempt
         that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the hold alone, then neither;
         or neither), from the shape this run started from."""
-        if config.structure and config.far_metric > 0 and self._far_metric(drag, config) is None:
+        if config.structure and config.far_metric > 0 and self._hold_setup(drag, config)[2].numel() == 0:
             config = config.replace(far_metric=0.0)  # no far field to filter: the metric would change nothing
         attempts = [config] + retry_configs(config)
         if len(attempts) > 1:
@@ -857,12 +858,7 @@ class EditSession:
         dev = self.device
         param = self._ws_geo[:, start:stop].clone().requires_grad_(True)
         prefix, suffix = self._ws_geo[:, :start], self._ws_geo[:, stop:]
-        # the far-field metric (EditConfig.far_metric): both steps' gradients filtered by it, and an Adam that
-        # keeps the filtered direction
-        metric = self._far_metric(drag, config) if config.structure and config.far_metric > 0 else None
-        adam = torch.optim.Adam if metric is None else ScalarAdam
-        opt = adam([param], lr=config.lr)
-        opt_shove = adam([param], lr=config.shove_lr) if (config.structure or config.semantic) else None
+        metric = None  # the far-field metric's filter: taken after iteration 0 (below)
 
         def filtered(grad):
             return grad if metric is None else (metric @ grad.reshape(-1)).reshape(grad.shape)
@@ -896,6 +892,18 @@ class EditSession:
             yield dataclasses.replace(state, stop_reason=reason)
             return
         yield state
+
+        # the far-field metric (EditConfig.far_metric): both steps' gradients filtered by it, and an Adam that
+        # keeps the filtered direction. Its Jacobian (once per drag) is taken after iteration 0 has been shown, and
+        # a stop() asked for meanwhile ends the run on iteration 0 (nothing cached: the next run takes it again)
+        if config.structure and config.far_metric > 0:
+            metric = self._far_metric(drag, config)
+            if metric is _STOPPED:
+                yield dataclasses.replace(state, stop_reason="stopped")
+                return
+        adam = torch.optim.Adam if metric is None else ScalarAdam
+        opt = adam([param], lr=config.lr)
+        opt_shove = adam([param], lr=config.shove_lr) if (config.structure or config.semantic) else None
 
         band = self._band_for(config)
         if band is not None:
@@ -1254,7 +1262,9 @@ class EditSession:
             raise EditError("far_jacobian needs a drag: call set_drag first")
         return self._far_jacobian(self._drag, config or EditConfig(), step)
 
-    def _far_jacobian(self, drag: _Drag, config: EditConfig, step: float = 1e-3) -> torch.Tensor:
+    def _far_jacobian(self, drag: _Drag, config: EditConfig, step: float = 1e-3,
+                      stoppable: bool = False) -> torch.Tensor | None:
+        """J (``far_jacobian``); with ``stoppable``, None as soon as stop() has been asked for."""
         g = self.generator
         lattice, s0, r = self._hold_setup(drag, config)
         w = r.sqrt()[:, None].expand(s0.shape).reshape(-1)
@@ -1273,6 +1283,8 @@ class EditSession:
             flat = param.reshape(-1)
             cols = []
             for j in range(flat.numel()):
+                if stoppable and self._stop:
+                    return None
                 q = flat.clone()
                 q[j] += step
                 cols.append((far(q.reshape(param.shape)) - base) / step)
@@ -1281,12 +1293,15 @@ class EditSession:
     def _far_metric(self, drag: _Drag, config: EditConfig) -> torch.Tensor | None:
         """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``). J is
         taken once per drag (and far field: hold points, radius, rows), at the start of the first run that uses the
-        metric (for a new drag, its first shape); another ``far_metric`` only changes ``e``. None where no hold point
-        lies beyond ``hold_radius`` (or J is 0)."""
+        metric (for a new drag, its first shape), after its iteration 0; another ``far_metric`` only changes ``e``. None
+        where no hold point lies beyond ``hold_radius`` (or J is 0); ``_STOPPED`` when stop() ended J part-way."""
         key = ("metric", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
                config.structure_patch_spacing, self._rows(config))
         if drag.setup.get("metric_key") != key:
-            J = self._far_jacobian(drag, config).double()
+            J = self._far_jacobian(drag, config, stoppable=True)
+            if J is None:
+                return _STOPPED
+            J = J.double()
             eig = None
             if J.shape[0] > 0 and J.shape[1] > 0:
                 lam, vec = torch.linalg.eigh(J.T @ J / J.shape[0])

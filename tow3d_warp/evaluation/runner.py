@@ -21,7 +21,8 @@ Per entry, beside results.json:
 
 An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
 within ``stop_distance``, the engine's stop rule), hold_retry_at (the iteration after which the far-field hold's
-first retry started the drag again from its first shape, ``edit.retry_configs``, or None), initial/final handle-target
+first retry started the drag again from its first shape, ``edit.retry_configs``, or None) and hold_retries_at (those
+of every retry: the metric's ladder can have two), initial/final handle-target
 distances, the distance from each target to the edited surface (independent of the tracker), wall time of the edit
 (the engine's loop, model and encoder loading excluded) and of the metrics, the image metrics (per view and mean),
 the mesh metrics against the original mesh, statistics of the edited mesh, and for ground-truth tasks the
@@ -121,9 +122,10 @@ def _defaults_note(digest) -> str:
 METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",), "far_metric": ("tow3d", "structure-only"),
                       **{f"hold_{k}": ("tow3d", "structure-only")
                          for k in ("weight", "radius", "points", "decay", "retry")}}
-# Fields that do nothing while a switch has its off value, left out of every digest then (so adding an option that
-# is off by default does not invalidate earlier entries): prefix -> (switch, off value).
-INERT_UNLESS = {"hold_": ("hold_weight", 0.0), "far_metric": ("far_metric", 0.0)}
+# Fields that do nothing while every switch that reads them has its off value, left out of every digest then (so
+# adding an option that is off by default does not invalidate earlier entries): prefix -> ((switch, off value), ...).
+# The far-field metric reads the hold's points, radius and retry too.
+INERT_UNLESS = {"hold_": (("hold_weight", 0.0), ("far_metric", 0.0)), "far_metric": (("far_metric", 0.0),)}
 
 
 def edit_defaults_digest(method: str) -> str:
@@ -133,7 +135,7 @@ def edit_defaults_digest(method: str) -> str:
     from ..edit import EditConfig
 
     full = EditConfig().to_dict()
-    inert = [p for p, (switch, off) in INERT_UNLESS.items() if full.get(switch) == off]
+    inert = [p for p, switches in INERT_UNLESS.items() if all(full.get(k) == off for k, off in switches)]
     d = {k: v for k, v in full.items() if k not in ("structure", "semantic", "method")
          and method in METHOD_ONLY_FIELDS.get(k, (method,)) and not any(k.startswith(p) for p in inert)}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
@@ -479,13 +481,13 @@ class _Runner:
         try:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
-            retried = None  # the iteration after which the hold's (first) retry started again (EditConfig.hold_retry)
+            retried = []  # the iterations after which each of the hold's retries started again (EditConfig.hold_retry)
             n_retry = 0
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
                 if state.restarted:
-                    retried = state.iteration - 1 if retried is None else retried
+                    retried.append(state.iteration - 1)
                     n_retry += 1
                 if bar is not None:
                     limit = cfg.max_iters * (1 + n_retry)  # each of the hold's retries: as many more
@@ -510,7 +512,7 @@ class _Runner:
                      initial_distances=first.distances.tolist(), final_distances=last.distances.tolist(),
                      final_max_distance=last.max_distance, wall_time_s=wall,
                      time_per_iteration_s=wall / max(1, last.iteration), final_losses=dict(last.losses),
-                     final_lr=last.lr, hold_retry_at=retried)
+                     final_lr=last.lr, hold_retry_at=retried[0] if retried else None, hold_retries_at=retried)
         if mesh.faces.shape[0]:
             _, d_surf, _ = closest_points_on_mesh(last.targets, mesh.verts, mesh.faces)
             entry["target_surface_distances"] = d_surf.tolist()
