@@ -387,6 +387,34 @@ def test_far_metric_filters_the_drag_step(chair):
     assert calls == []
 
 
+def test_far_metric_filters_the_shove_step(chair):
+    """The shove's step goes through the same filter: after one iteration (the shape has moved, so the structure
+    loss is not 0), a second run with the drag's rate negligible changes the latent by ScalarAdam's first step on the
+    filtered gradient of the structure loss (the engine's own loss at the structure points the shove tracked; the
+    filter of the drag's Jacobian, kept from the first run, recomputed in numpy as above)."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    first = config_for_method("structure-only", max_iters=1, hold_weight=0.0, hold_retry=False, **{**FAST, **METRIC})
+    J = s.far_jacobian(first).double().numpy()
+    B = J.T @ J / J.shape[0]
+    e = first.far_metric * np.trace(B) / B.shape[0]
+    filt = e * np.linalg.inv(B + e * np.eye(B.shape[0]))
+    _run(s, first)
+    ws0 = s.ws[0]
+    cfg = first.replace(lr=1e-12)
+    _run(s, cfg)
+    param = ws0[:, 12:].clone().requires_grad_(True)
+    planes = s.generator.synthesize(torch.cat([ws0[:, :12], param], 1), None).geo
+    (grad,) = torch.autograd.grad(s._structure_loss(s._drag, planes, cfg), param)
+    fg = filt @ grad.reshape(-1).double().numpy()
+    expected = -cfg.shove_lr * fg / (np.sqrt((fg ** 2).mean()) + 1e-8)
+    delta = (s.ws[0][:, 12:] - ws0[:, 12:]).reshape(-1).double().numpy()
+    np.testing.assert_allclose(delta, expected, rtol=0, atol=2e-3 * np.abs(expected).max())
+    plain = -grad.reshape(-1).double().numpy()
+    assert np.dot(delta, plain) / (np.linalg.norm(delta) * np.linalg.norm(plain)) < 0.9
+
+
 def test_far_metric_jacobian_comes_after_iteration_zero_and_stops(chair, monkeypatch):
     """The metric's Jacobian is taken after iteration 0 has been yielded (a caller sees the shape before the
     generator passes), and a stop() asked for during them ends the run on iteration 0 at once, with nothing cached:
