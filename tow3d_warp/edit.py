@@ -232,9 +232,9 @@ class EditConfig:
             scaled down by ``e / (lambda + e)``. The steps then use Adam with one second moment for the whole
             tensor (``ScalarAdam``), which keeps that direction (per-coordinate Adam would undo it). Only with
             ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. 0 (the default) turns
-            it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (+0.5 to
-            +1.2 dB PSNR over the hold alone on the drags run so far, with more iterations and some Hausdorff
-            distances up), kept as an option until the whole suite has been run with it.
+            it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (over the
+            whole suite, with the retry ladder: +0.9 / +0.5 dB PSNR over the hold alone on the tune / held-out drags,
+            Chamfer lower, but two thirds more iterations and the Hausdorff distance up), an option for that trade.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
