@@ -482,15 +482,13 @@ class _Runner:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
             retried = []  # the iterations after which each of the hold's retries started again (EditConfig.hold_retry)
-            n_retry = 0
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
                 if state.restarted:
                     retried.append(state.iteration - 1)
-                    n_retry += 1
                 if bar is not None:
-                    limit = cfg.max_iters * (1 + n_retry)  # each of the hold's retries: as many more
+                    limit = cfg.max_iters * (1 + len(retried))  # each of the hold's retries: as many more
                     bar.set_postfix_str(f"it {state.iteration}/{limit} dist {state.max_distance:.4f}",
                                         refresh=False)
                     bar.refresh()
