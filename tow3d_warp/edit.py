@@ -1254,16 +1254,22 @@ class EditSession:
             drag.setup["hold_key"] = key
         return drag.setup["hold"]
 
-    def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3) -> torch.Tensor:
+    def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3,
+                     batch: int | None = None) -> torch.Tensor:
         """J of the far-field metric (``EditConfig.far_metric``) for the current drag at the current latent:
         (lattice points x their lattice, optimised latent coordinates), the far-field SDF weighted by the square
-        root of each point's ramp, by forward differences of ``step`` (one generator pass per coordinate)."""
+        root of each point's ramp, by forward differences of ``step`` (one generator pass per coordinate, ``batch``
+        of them in one batched pass; None: 32 on CUDA, where a single pass is launch-bound (10 times quicker than
+        batch 1 on an H200), and 1 elsewhere: on the CPU batch 4 saves a quarter, but any batch changes J by its
+        rounding, and the CPU's metric runs of the twenty-first session reproduce bit for bit with batch 1)."""
         if self._drag is None:
             raise EditError("far_jacobian needs a drag: call set_drag first")
-        return self._far_jacobian(self._drag, config or EditConfig(), step)
+        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
+            raise EditError(f"far_jacobian's batch must be a positive int or None, got {batch!r}")
+        return self._far_jacobian(self._drag, config or EditConfig(), step, batch=batch)
 
     def _far_jacobian(self, drag: _Drag, config: EditConfig, step: float = 1e-3,
-                      stoppable: bool = False) -> torch.Tensor | None:
+                      stoppable: bool = False, batch: int | None = None) -> torch.Tensor | None:
         """J (``far_jacobian``); with ``stoppable``, None as soon as stop() has been asked for."""
         g = self.generator
         lattice, s0, r = self._hold_setup(drag, config)
@@ -1275,20 +1281,25 @@ class EditSession:
         if r.numel() == 0:  # no point beyond hold_radius of the drag: no far field
             return ws.new_zeros((0, param.numel()))
 
-        def far(p):
-            return g.sdf(torch.cat([prefix, p, suffix], 1), lattice)[0].reshape(-1) * w
+        def far(p):  # p: (b, rows, w_dim) -> (b, far-field values)
+            b = p.shape[0]
+            full = torch.cat([prefix.expand(b, -1, -1), p, suffix.expand(b, -1, -1)], 1)
+            return g.sdf(full, lattice).reshape(b, -1) * w
 
-        with torch.no_grad():
-            base = far(param)
-            flat = param.reshape(-1)
+        if batch is None:
+            batch = 32 if lattice.is_cuda else 1
+        with torch.no_grad(), _ieee_float32():
+            base = far(param)[0]
+            n = param.numel()
             cols = []
-            for j in range(flat.numel()):
+            for j0 in range(0, n, batch):
                 if stoppable and self._stop:
                     return None
-                q = flat.clone()
-                q[j] += step
-                cols.append((far(q.reshape(param.shape)) - base) / step)
-        return torch.stack(cols, 1) if cols else base.new_zeros((base.numel(), 0))
+                j = torch.arange(j0, min(n, j0 + batch), device=param.device)
+                q = param.reshape(1, -1).repeat(j.numel(), 1)
+                q[torch.arange(j.numel(), device=q.device), j] += step
+                cols.append(((far(q.reshape(-1, *param.shape[1:])) - base) / step).T)
+        return torch.cat(cols, 1) if cols else base.new_zeros((base.numel(), 0))
 
     def _far_metric(self, drag: _Drag, config: EditConfig) -> torch.Tensor | None:
         """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``). J is
@@ -1643,6 +1654,19 @@ def path_distance(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor
     ap = points[:, None, :] - starts[None]  # (m, n, 3)
     t = ((ap * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]).clamp(0.0, 1.0)
     return (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
+
+
+@contextlib.contextmanager
+def _ieee_float32():
+    """Full float32 in cuDNN's convolutions and in matmuls (no TF32) inside, as before outside. TF32 keeps 10 bits of
+    mantissa: a forward difference of 1e-3 on the SDF is then rounding. On an H200 (twenty-second session) J with
+    TF32 was 108 % of autograd's J^T u away from it, without 1.8-2.6 % (the CPU's: 1.8 %)."""
+    conv, mm = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = conv, mm
 
 
 def _path_ramp(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float) -> torch.Tensor:
