@@ -353,6 +353,54 @@ def test_far_jacobian_against_autograd(chair):
     assert s.far_jacobian(wide).shape == (0, J.shape[1]) and s._far_metric(drag, wide) is None
 
 
+def test_far_metric_empty_rows(chair):
+    """far_metric_empty: J gains one row per chosen grid vertex, the grid vertices where the first shape's SDF lies in
+    (-band, 0), farther than EMPTY_GAP from its surface vertices (scipy's KD-tree here) and beyond hold_radius of the
+    drag (the ramp restated from the path distance), at most far_metric_empty_points of them; their rows are forward
+    differences of the SDF there (against autograd), weighted by the square root of the ramp; the surface lattice's
+    rows stay as they were."""
+    from scipy.spatial import cKDTree
+
+    from tow3d_warp.edit import EMPTY_GAP
+
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    base = config_for_method("structure-only", **{**FAST, **METRIC})
+    cfg = base.replace(far_metric_empty=0.05, far_metric_empty_points=40)
+    drag = s._drag
+    g = chair.generator
+    tv = g.tet_verts
+    sdf = g.sdf(s.ws[0], tv)[0, :, 0].detach().numpy()
+    gap = cKDTree(drag.mesh0.verts.numpy()).query(tv.numpy())[0]
+    near_level = (sdf < 0) & (sdf > -0.05) & (gap > EMPTY_GAP)
+    assert near_level.sum() > 1000  # enough candidates for the cap to matter
+    pts, r = s._empty_setup(drag, cfg)
+    assert pts.shape == (40, 3)
+    idx = nearest_vertices(pts, tv)[0].numpy()
+    assert np.array_equal(tv[idx].numpy(), pts.numpy()) and near_level[idx].all() and len(set(idx.tolist())) == 40
+    ramp = np.clip((_path_distance_reference(tv[idx], drag.handles0, drag.targets) - cfg.hold_radius)
+                   / cfg.hold_radius, 0.0, 1.0)
+    assert (ramp > 0).all()
+    np.testing.assert_allclose(r.numpy(), ramp, rtol=1e-5, atol=1e-6)
+    J0 = s.far_jacobian(base).double()
+    J = s.far_jacobian(cfg).double()
+    assert J.shape == (J0.shape[0] + 40, J0.shape[1])
+    # up to the differences' rounding: a float32 step of an SDF value over the step of 1e-3 is about 3e-5
+    torch.testing.assert_close(J[:J0.shape[0]], J0, rtol=0, atol=1e-4)
+    ws0 = s.ws[0]
+    param = ws0[:, 12:].clone().requires_grad_(True)
+    far = g.sdf(torch.cat([ws0[:, :12], param], 1), pts)[0, :, 0] * r.sqrt()
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        u = torch.randn(40, generator=gen)
+        (vjp,) = torch.autograd.grad(far, param, u, retain_graph=True)
+        fd = J[J0.shape[0]:].T @ u.double()
+        assert float((fd - vjp.reshape(-1).double()).norm() / vjp.norm()) < 0.05
+    # off: no rows
+    assert s._empty_setup(drag, base)[0].shape == (0, 3)
+
+
 def test_far_metric_filters_the_drag_step(chair):
     """With the far-field metric a drag step is ScalarAdam's on the filtered gradient e (J^T J / m + e I)^-1 g (the
     filter recomputed here in numpy from far_jacobian, e = far_metric x the mean eigenvalue of J^T J / m); g is the

@@ -382,6 +382,10 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     metric_only = digests(hold_weight=0.0, far_metric=0.1)
     assert [a == b for a, b in zip(digests(hold_weight=0.0, far_metric=0.1, hold_radius=0.2), metric_only)] == [
         True, False, True, False]
+    # its empty-space rows: inert while the metric is off, the structure module's when it is on
+    assert digests(far_metric_empty=0.1) == list(both.values())
+    assert [a == b for a, b in zip(digests(far_metric=0.1, far_metric_empty=0.1), digests(far_metric=0.1))] == [
+        True, False, True, False]
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
     assert digest("drag3d") == was
 

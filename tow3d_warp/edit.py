@@ -56,6 +56,9 @@ __all__ = ["EditConfig", "KeepRegion", "EditSession", "IterationState", "SnapRes
 
 METHODS = ("tow3d", "drag3d", "structure-only", "semantic-only")
 _STOPPED = object()  # what _far_metric returns when stop() ended its Jacobian part-way
+# far_metric_empty's points are grid vertices at least this far from the first shape's surface vertices (the hold's
+# lattice covers what is nearer)
+EMPTY_GAP = 0.03
 
 
 class EditError(ValueError):
@@ -235,6 +238,13 @@ class EditConfig:
             it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (over the
             whole suite, with the retry ladder: +0.9 / +0.5 dB PSNR over the hold alone on the tune / held-out drags,
             Chamfer lower, but two thirds more iterations and the Hausdorff distance up), an option for that trade.
+        far_metric_empty, far_metric_empty_points: J's far field also in **empty space near the surface level**
+            (twenty-second session): with ``far_metric_empty`` > 0, up to ``far_metric_empty_points`` grid vertices
+            (a farthest-point subset) where the first shape's SDF lies in (-``far_metric_empty``, 0), i.e. just
+            outside, that are farther than ``EMPTY_GAP`` from its surface and beyond ``hold_radius`` of the drag add
+            one row each (their SDF, weighted by the square root of their ramp). The directions that would lift such
+            a near-level plateau over the level - new material far from the drag, which the surface lattice does not
+            see - are then damped too. 0 (the default) leaves them out. Only with ``far_metric`` on.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -292,6 +302,8 @@ class EditConfig:
     hold_decay: float = 0.5
     hold_retry: bool = True
     far_metric: float = 0.0
+    far_metric_empty: float = 0.0
+    far_metric_empty_points: int = 2000
     n_views: int = 6
     view_resolution: int = 128
     view_radius: float = 1.6
@@ -325,13 +337,13 @@ class EditConfig:
                      "track_patch_spacing", "hold_radius"):
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "w_sdf", "step_min", "hold_weight", "far_metric"):
+                     "w_sdf", "step_min", "hold_weight", "far_metric", "far_metric_empty"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius"):
             pos(name, integer=True, allow_zero=True)
         for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window",
-                     "boost_horizon", "hold_points"):
+                     "boost_horizon", "hold_points", "far_metric_empty_points"):
             pos(name, integer=True)
         if (not isinstance(self.lr_boost, (int, float)) or isinstance(self.lr_boost, bool)
                 or not math.isfinite(self.lr_boost) or self.lr_boost < 1):
@@ -1254,6 +1266,32 @@ class EditSession:
             drag.setup["hold_key"] = key
         return drag.setup["hold"]
 
+    def _empty_setup(self, drag: _Drag, config: EditConfig):
+        """The far field's empty-space points (``EditConfig.far_metric_empty``): (points (k, 3), their ramp (k,)),
+        both empty when it is 0."""
+        key = ("empty", config.far_metric_empty, config.far_metric_empty_points, config.hold_radius)
+        if drag.setup.get("empty_key") != key:
+            g = self.generator
+            v0 = drag.mesh0.verts
+            pts, r = v0[:0], v0.new_zeros((0,))
+            if config.far_metric_empty > 0 and v0.shape[0] > 0:
+                g.ensure_tet_grid()
+                tv = g.tet_verts
+                with torch.no_grad():
+                    sdf = g.sdf(drag.ws_geo0, tv)[0, :, 0]
+                ramp = _path_ramp(tv, drag.handles0, drag.targets, config.hold_radius)
+                sel = (sdf < 0) & (sdf > -config.far_metric_empty) & (ramp > 0)
+                idx = sel.nonzero()[:, 0]
+                if idx.numel():
+                    _, gap = nearest_vertices(tv[idx], v0)
+                    idx = idx[gap > EMPTY_GAP]
+                if idx.numel():
+                    idx = idx[farthest_point_sampling(tv[idx], config.far_metric_empty_points, start=0)]
+                pts, r = tv[idx], ramp[idx]
+            drag.setup["empty"] = (pts, r)
+            drag.setup["empty_key"] = key
+        return drag.setup["empty"]
+
     def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3,
                      batch: int | None = None) -> torch.Tensor:
         """J of the far-field metric (``EditConfig.far_metric``) for the current drag at the current latent:
@@ -1274,6 +1312,10 @@ class EditSession:
         g = self.generator
         lattice, s0, r = self._hold_setup(drag, config)
         w = r.sqrt()[:, None].expand(s0.shape).reshape(-1)
+        empty, r_empty = self._empty_setup(drag, config)
+        if empty.shape[0]:  # the empty-space rows (far_metric_empty) after the surface lattice's
+            lattice = torch.cat([lattice, empty])
+            w = torch.cat([w, r_empty.sqrt()])
         start, stop = self._rows(config)
         ws = self._ws_geo
         prefix, suffix = ws[:, :start], ws[:, stop:]
@@ -1307,7 +1349,8 @@ class EditSession:
         metric (for a new drag, its first shape), after its iteration 0; another ``far_metric`` only changes ``e``. None
         where no hold point lies beyond ``hold_radius`` (or J is 0); ``_STOPPED`` when stop() ended J part-way."""
         key = ("metric", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
-               config.structure_patch_spacing, self._rows(config))
+               config.structure_patch_spacing, self._rows(config), config.far_metric_empty,
+               config.far_metric_empty_points)
         if drag.setup.get("metric_key") != key:
             J = self._far_jacobian(drag, config, stoppable=True)
             if J is None:

@@ -117,9 +117,11 @@ def _defaults_note(digest) -> str:
 
 # EditConfig fields that only some methods read, left out of the other methods' digests: a change of one of them
 # (or its addition) does not invalidate the entries of methods that never read it. shove_balance combines the
-# shove's two terms, which only ToW3D has; the far-field hold (hold_*) and metric (far_metric) belong to the
-# structure module.
-METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",), "far_metric": ("tow3d", "structure-only"),
+# shove's two terms, which only ToW3D has; the far-field hold (hold_*) and metric (far_metric, far_metric_empty*)
+# belong to the structure module.
+METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",),
+                      **{k: ("tow3d", "structure-only")
+                         for k in ("far_metric", "far_metric_empty", "far_metric_empty_points")},
                       **{f"hold_{k}": ("tow3d", "structure-only")
                          for k in ("weight", "radius", "points", "decay", "retry")}}
 # Fields that do nothing while every switch that reads them has its off value, left out of every digest then (so
