@@ -401,6 +401,29 @@ def test_far_metric_empty_rows(chair):
     assert s._empty_setup(drag, base)[0].shape == (0, 3)
 
 
+def test_metric_takes_jacobian(chair):
+    """metric_takes_jacobian: true for a drag's first run with the metric, false once its Jacobian is kept, for a
+    config without the metric, or where no hold point lies beyond hold_radius; the run then takes it, or not."""
+    s = EditSession(chair, seed=3)
+    cfg = config_for_method("structure-only", max_iters=1, hold_retry=False, **{**FAST, **METRIC})
+    assert not s.metric_takes_jacobian(cfg)  # no drag yet
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    assert s.metric_takes_jacobian(cfg)
+    assert not s.metric_takes_jacobian(cfg.replace(far_metric=0.0))
+    assert not s.metric_takes_jacobian(cfg.replace(structure=False))
+    assert not s.metric_takes_jacobian(cfg.replace(hold_radius=5.0))
+    calls = []
+    take = s._far_jacobian
+    s._far_jacobian = lambda *a, **k: calls.append(1) or take(*a, **k)
+    _run(s, cfg)
+    assert calls == [1] and not s.metric_takes_jacobian(cfg)
+    assert not s.metric_takes_jacobian(cfg.replace(far_metric=1.0))  # another strength: the same Jacobian
+    assert s.metric_takes_jacobian(cfg.replace(far_metric_empty=0.05))  # another far field: a new one
+    _run(s, cfg.replace(hold_radius=5.0))
+    assert calls == [1]
+
+
 def test_far_metric_filters_the_drag_step(chair):
     """With the far-field metric a drag step is ScalarAdam's on the filtered gradient e (J^T J / m + e I)^-1 g (the
     filter recomputed here in numpy from far_jacobian, e = far_metric x the mean eigenvalue of J^T J / m); g is the

@@ -107,6 +107,13 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
             "shape without it (hold_retry)") in text
     assert f"{out}: 7 frames (6 iterations" in text and "stopped at --max-iters 2 (3 times: hold_retry)" in text
+    # a hold radius that covers the whole shape: no far field, so no Jacobian and no word of one
+    rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "1", "--no-png",
+                    "--set", "n_structure=32", "--set", "far_metric=0.1", "--set", "hold_radius=5.0",
+                    "--set", "hold_retry=false"))
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "Jacobian" not in text and read_timeline(out).frames == [0, 1]
 
 
 def test_task_file(handle, tmp_path, capsys):

@@ -53,6 +53,7 @@ class FakeSession:
     delay = 0.0
     fail_at: int | None = None
     step = 0.01
+    jacobian_delay: float | None = None  # a run with the metric: seconds of "Jacobian" after its first state
 
     def __init__(self, model=None, seed=0):
         sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
@@ -95,6 +96,9 @@ class FakeSession:
     def stop(self):
         self._stop = True
 
+    def metric_takes_jacobian(self, config):
+        return self.jacobian_delay is not None
+
     def commit(self):
         self._drag = None
 
@@ -119,6 +123,7 @@ class FakeSession:
         self._stop = False
         self._t0 = time.perf_counter()
         yield self._state()
+        time.sleep(self.jacobian_delay or 0.0)
         for it in range(1, config.max_iters + 1):
             time.sleep(self.delay)
             d = self._drag
@@ -291,6 +296,29 @@ def test_run_undo_reset(fake):
     # Run without handles says so
     assert fake.request_run() and fake.wait_idle(10)
     assert "add a handle" in fake.last_message
+
+
+@pytest.mark.parametrize("says", [True, False])
+def test_its_counts_after_the_metrics_jacobian(tmp_path, monkeypatch, says):
+    """Where the run takes the far-field metric's Jacobian between its first state and its first step (0.6 s here,
+    then 0.01 s an iteration), the editor's it/s counts from the state after it and says it is taken; a session that
+    does not say so gets its set-up counted (the control)."""
+    monkeypatch.setattr(FakeSession, "delay", 0.01)
+    monkeypatch.setattr(FakeSession, "jacobian_delay", 0.6)
+    if not says:
+        monkeypatch.setattr(FakeSession, "metric_takes_jacobian", lambda self, config: False)
+    srv = _fake_server(tmp_path, config=config_for_method("drag3d", max_iters=6))
+    try:
+        srv.click(*_ray_to((0.0, 0.0, 0.0)))
+        srv.set_target(0, srv.handles[0] + [0.0, 0.2, 0.0])
+        messages = []
+        monkeypatch.setattr(srv, "_message", lambda text, *a, **k: messages.append(text))
+        assert srv.request_run() and srv.wait_idle(20)
+        its = srv.history[-1]["it_s"]
+        assert (its > 12) if says else (0 < its < 9.1), its  # 5 iterations in 0.05 s (and the frames), or 6 in 0.66 s
+        assert any("takes its Jacobian" in m for m in messages) == says
+    finally:
+        srv.stop()
 
 
 def test_second_run_is_refused_and_stop_works(fake, monkeypatch):

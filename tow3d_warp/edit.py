@@ -1292,6 +1292,17 @@ class EditSession:
             drag.setup["empty_key"] = key
         return drag.setup["empty"]
 
+    def metric_takes_jacobian(self, config: EditConfig) -> bool:
+        """Whether a run of the current drag with ``config`` takes the far-field metric's Jacobian (after its
+        iteration 0): the metric on (``structure`` and ``far_metric`` > 0), a far field to take it of (a hold point
+        beyond ``hold_radius`` of the drag) and no Jacobian of this drag and far field kept from an earlier run."""
+        drag = self._drag
+        if drag is None or not (config.structure and config.far_metric > 0):
+            return False
+        if self._hold_setup(drag, config)[2].numel() == 0:
+            return False
+        return drag.setup.get("metric_key") != self._metric_key(config)
+
     def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3,
                      batch: int | None = None) -> torch.Tensor:
         """J of the far-field metric (``EditConfig.far_metric``) for the current drag at the current latent:
@@ -1343,14 +1354,18 @@ class EditSession:
                 cols.append(((far(q.reshape(-1, *param.shape[1:])) - base) / step).T)
         return torch.cat(cols, 1) if cols else base.new_zeros((base.numel(), 0))
 
+    def _metric_key(self, config: EditConfig) -> tuple:
+        """What the far-field metric's Jacobian of a drag depends on besides the drag (its far field and rows)."""
+        return ("metric", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
+                config.structure_patch_spacing, self._rows(config), config.far_metric_empty,
+                config.far_metric_empty_points)
+
     def _far_metric(self, drag: _Drag, config: EditConfig) -> torch.Tensor | None:
         """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``). J is
         taken once per drag (and far field: hold points, radius, rows), at the start of the first run that uses the
         metric (for a new drag, its first shape), after its iteration 0; another ``far_metric`` only changes ``e``. None
         where no hold point lies beyond ``hold_radius`` (or J is 0); ``_STOPPED`` when stop() ended J part-way."""
-        key = ("metric", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
-               config.structure_patch_spacing, self._rows(config), config.far_metric_empty,
-               config.far_metric_empty_points)
+        key = self._metric_key(config)
         if drag.setup.get("metric_key") != key:
             J = self._far_jacobian(drag, config, stoppable=True)
             if J is None:

@@ -267,12 +267,8 @@ def edit_main(argv) -> int:
 
         bar = tqdm(total=config.max_iters, desc=f"{config.method} {name}#{seed}", unit="it", leave=True,
                    dynamic_ncols=True)
-    if config.structure and config.far_metric > 0:  # its Jacobian comes before the first step (docs/EDITING.md)
-        msg = "taking the far-field metric's Jacobian (one generator pass per optimised latent coordinate) ..."
-        if bar is not None:
-            bar.write(msg)
-        else:
-            print(msg)
+    # the far-field metric's Jacobian comes after iteration 0, before the first step (docs/EDITING.md)
+    jacobian = session.metric_takes_jacobian(config)
     first = last = None
     n_retry = 0
     t0 = time.perf_counter()
@@ -294,6 +290,13 @@ def edit_main(argv) -> int:
                 if bar is not None and k > 0:
                     bar.update(1)
                     bar.set_postfix_str(_postfix(state), refresh=False)
+                if k == 0 and jacobian and state.stop_reason is None:
+                    msg = ("taking the far-field metric's Jacobian (one generator pass per optimised latent "
+                           "coordinate) ...")
+                    if bar is not None:
+                        bar.write(msg)
+                    else:
+                        print(msg)
     except KeyboardInterrupt:
         status = EXIT_INTERRUPTED
     except (FloatingPointError, RuntimeError) as exc:

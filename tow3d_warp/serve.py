@@ -704,8 +704,9 @@ class EditorServer:
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
                           + (f", and as many more {retry_plan(config)} if the {config.far_field_terms} keeps the "
                              "drag from its targets" if config.hold_retries else "") + ") ...")
-            if config.structure and config.far_metric > 0:
-                self._message("the far-field metric: a drag's first run with it starts by taking its Jacobian (one "
+            jacobian = session.metric_takes_jacobian(config)
+            if jacobian:
+                self._message("the far-field metric: this run takes its Jacobian after the first state (one "
                               "generator pass per optimised latent coordinate)")
             first_it = t_first = None
             n_retry = 0
@@ -713,7 +714,10 @@ class EditorServer:
                 # run() clears the session's stop flag when it starts: repeat a Stop that came before that
                 if self._stopping.is_set() or self._stop_requested:
                     session.stop()
-                if first_it is None:  # it/s counts from the state before the first step (set-up excluded)
+                # it/s counts from the state before the first step (set-up excluded), or, where the metric's
+                # Jacobian comes between that state and the first step, from the state after it
+                if first_it is None or jacobian:
+                    jacobian = jacobian and first_it is None  # restart the count once, at the state after it
                     first_it, t_first = state.iteration, time.perf_counter()
                 last = state
                 if state.restarted:
