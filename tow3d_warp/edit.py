@@ -1306,8 +1306,8 @@ class EditSession:
     def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3,
                      batch: int | None = None) -> torch.Tensor:
         """J of the far-field metric (``EditConfig.far_metric``) for the current drag at the current latent:
-        (lattice points x their lattice, optimised latent coordinates), the far-field SDF weighted by the square
-        root of each point's ramp, by forward differences of ``step`` (one generator pass per coordinate, ``batch``
+        (lattice points x their lattice, then ``far_metric_empty``'s points, if any; optimised latent coordinates),
+        the far-field SDF weighted by the square root of each point's ramp, by forward differences of ``step`` (one generator pass per coordinate, ``batch``
         of them in one batched pass; None: 32 on CUDA, where a single pass is launch-bound (10 times quicker than
         batch 1 on an H200), and 1 elsewhere: on the CPU batch 4 saves a quarter, but any batch changes J by its
         rounding, and the CPU's metric runs of the twenty-first session reproduce bit for bit with batch 1)."""

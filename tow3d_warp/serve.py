@@ -1161,6 +1161,10 @@ class EditorServer:
             # 2-core CPU)
             g["far_metric"] = gui.add_number("Far-field metric", initial_value=float(base.far_metric), min=0.0,
                                              max=100.0, step=0.01)
+            # 0: off; with the metric, its Jacobian also in the empty space just outside the surface level (the
+            # SDF band's width; 0.1 measured)
+            g["far_metric_empty"] = gui.add_number("Metric: empty space", initial_value=float(base.far_metric_empty),
+                                                   min=0.0, max=1.0, step=0.01)
             g["n_views"] = gui.add_number("Semantic views", initial_value=int(base.n_views), min=1, max=24, step=1)
             g["n_structure"] = gui.add_number("Structure points", initial_value=int(base.n_structure), min=8,
                                               max=4096, step=1)
@@ -1196,12 +1200,13 @@ class EditorServer:
             vals = {"method": label_to_method.get(g["method"].value, "tow3d")}
             for k in ("max_iters", "n_views", "n_structure"):
                 vals[k] = int(round(g[k].value))
-            for k in ("lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight", "far_metric"):
+            for k in ("lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight", "far_metric",
+                      "far_metric_empty"):
                 vals[k] = float(g[k].value)
             self.set_config(**vals)
 
         for k in ("method", "max_iters", "lr", "step_size", "stop_distance", "w_geo", "w_sem", "hold_weight",
-                  "far_metric", "n_views", "n_structure"):
+                  "far_metric", "far_metric_empty", "n_views", "n_structure"):
             g[k].on_update(sync_config)
         sync_config()
 
