@@ -53,7 +53,8 @@ def main(argv=None) -> int:
     print(f"# {args.runs} eager and {args.runs} graphed runs of a {args.iters}-iteration ToW3D edit, TF32 "
           f"{'off' if args.no_tf32 else 'as torch leaves it'}, on {args.device}"
           + (f" ({torch.cuda.get_device_name(args.device)})" if torch.device(args.device).type == "cuda" else ""))
-    for i in range(args.iters + 1):
+    n = min(len(r) for g in groups.values() for r in g)  # a run that reached its targets stopped early
+    for i in range(n):
         print(f"iteration {i}")
         for k in KEYS:
             e = [r[i]["losses"][k] for r in groups[False]]

@@ -353,6 +353,49 @@ def test_far_jacobian_against_autograd(chair):
     assert s.far_jacobian(wide).shape == (0, J.shape[1]) and s._far_metric(drag, wide) is None
 
 
+def test_ieee_float32_puts_the_settings_back():
+    """_ieee_float32: TF32 off in cuDNN and matmuls inside (nested too), torch's settings as they were after, also
+    after an exception and with a matmul precision that the TF32 flag alone cannot express ("medium")."""
+    from tow3d_warp.edit import _ieee_float32
+
+    conv, prec = torch.backends.cudnn.allow_tf32, torch.get_float32_matmul_precision()
+    try:
+        torch.backends.cudnn.allow_tf32 = True
+        torch.set_float32_matmul_precision("medium")
+        with pytest.raises(RuntimeError, match="^inside$"):
+            with _ieee_float32():
+                with _ieee_float32():
+                    assert not torch.backends.cudnn.allow_tf32
+                    assert torch.get_float32_matmul_precision() == "highest"
+                assert not torch.backends.cudnn.allow_tf32  # the inner exit leaves the outer's settings
+                raise RuntimeError("inside")
+        assert torch.backends.cudnn.allow_tf32 and torch.get_float32_matmul_precision() == "medium"
+    finally:
+        torch.backends.cudnn.allow_tf32 = conv
+        torch.set_float32_matmul_precision(prec)
+
+
+def test_far_jacobian_halves_its_batch_when_out_of_memory(chair, monkeypatch):
+    """A batch the device has no memory for is halved and taken again: the same J as that smaller batch's."""
+    s = EditSession(chair, seed=3)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    cfg = config_for_method("structure-only", **{**FAST, **METRIC})
+    want = s.far_jacobian(cfg, batch=2)
+    real = chair.generator.sdf
+    sizes = []
+
+    def sdf(ws, points, planes=None):
+        sizes.append(ws.shape[0])
+        if ws.shape[0] > 3:  # a batch of 2 columns and its base fit, more do not
+            raise torch.cuda.OutOfMemoryError("CUDA out of memory (test)")
+        return real(ws, points, planes)
+
+    monkeypatch.setattr(chair.generator, "sdf", sdf)
+    got = s.far_jacobian(cfg, batch=8)
+    assert torch.equal(got, want) and sizes[:3] == [9, 5, 3] and set(sizes[3:]) <= {2, 3}
+
+
 def test_far_metric_empty_rows(chair):
     """far_metric_empty: J gains one row per chosen grid vertex, the grid vertices where the first shape's SDF lies in
     (-band, 0), farther than EMPTY_GAP from its surface vertices (scipy's KD-tree here) and beyond hold_radius of the
@@ -413,6 +456,8 @@ def test_metric_takes_jacobian(chair):
     assert not s.metric_takes_jacobian(cfg.replace(far_metric=0.0))
     assert not s.metric_takes_jacobian(cfg.replace(structure=False))
     assert not s.metric_takes_jacobian(cfg.replace(hold_radius=5.0))
+    assert not s.metric_takes_jacobian(cfg.replace(max_iters=0))  # the run ends at iteration 0
+    assert not s.metric_takes_jacobian(cfg.replace(stop_distance=1.0))  # reached already
     calls = []
     take = s._far_jacobian
     s._far_jacobian = lambda *a, **k: calls.append(1) or take(*a, **k)
@@ -518,6 +563,7 @@ def test_far_metric_jacobian_comes_after_iteration_zero_and_stops(chair, monkeyp
     assert [(st.iteration, st.stop_reason) for st in rest] == [(0, "stopped")]
     assert len(calls) == 5  # of the 258 (the lattice's first SDF, the base, 256 columns)
     assert "metric_key" not in s._drag.setup and torch.equal(s.ws[0], ws0)
+    assert s.metric_takes_jacobian(cfg)  # nothing kept: the next run takes it
     states = list(s.run(cfg, meshes=False))
     assert [st.stop_reason for st in states] == [None, "max_iters"] and "metric_key" in s._drag.setup
     assert len(calls) >= 5 + 257 and not torch.equal(s.ws[0], ws0)
@@ -1176,7 +1222,7 @@ def test_far_jacobian_on_cuda_against_autograd():
             u = torch.randn(far.shape[0], generator=gen, device=far.device)
             (vjp,) = torch.autograd.grad(far, param, u, retain_graph=True)
             assert float((J.T @ u.double() - vjp.reshape(-1).double()).norm() / vjp.norm()) < 0.05
-    assert torch.backends.cudnn.allow_tf32  # torch's own setting, put back
+    assert torch.backends.cudnn.allow_tf32 and torch.get_float32_matmul_precision() == "highest"  # put back
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
@@ -1192,7 +1238,8 @@ def test_edit_loop_graphs_match_eager_on_cuda():
     0.00063-0.00077; on CUDA the backward kernels' atomic adds (and TF32) are such noise. examples/loop_spread.py
     measured (H200, twenty-second session, eight runs with TF32 on and off): semantic losses at iteration 1 of
     0.077-0.088 eager and 0.082-0.270 graphed, at iteration 2 0.056 and 0.177 for two eager runs; structure losses
-    0.00058-0.00086; every run's handles within 0.0023 of the first's."""
+    0.00058-0.00086; every run's handles within 0.0023 of the first's. The test below compares the losses too, with
+    an optimiser that does not amplify rounding."""
     model = load_default("chair", device="cuda:0")
     runs = {}
     for graphs in (False, True):
@@ -1221,6 +1268,32 @@ def test_edit_loop_graphs_match_eager_on_cuda():
     assert not enc.disabled and enc.stats["graphed"] >= 4
     assert not sg._graphed.disabled and sg._graphed.stats["graphed"] > 0
     assert all(not getattr(v, "stats", {}).get("replayed") for v in se._steps.values())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
+def test_edit_loop_graphs_match_eager_without_sign_steps_on_cuda():
+    """The whole-loop comparison above with the far-field metric on, whose optimiser (ScalarAdam) steps along the
+    gradient instead of lr sign(g): no amplification of rounding, so the graphed and the eager edit must agree in
+    the losses of iterations 1 and 2 (the shove's structure and semantic terms included), not only in the handles.
+    Written in the twenty-second session, after its GPU time: the graphed runs' semantic losses at iteration 1
+    (0.082-0.270) sat apart from the eager ones (0.077-0.088), which per-coordinate Adam's amplified rounding
+    explains but a fault in a graph would too; this test tells them apart. Not yet run on a GPU."""
+    model = load_default("chair", device="cuda:0")
+    runs = {}
+    for graphs in (False, True):
+        s = EditSession(model, seed=3)
+        v = s.mesh.verts
+        h = v[v[:, 1].argmax()]
+        s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
+        cfg = config_for_method("tow3d", max_iters=2, cuda_graphs=graphs, hold_retry=False, far_metric=0.1,
+                                rows=(12, None), hold_points=48)  # METRIC's quick Jacobian, the semantic term on
+        runs[graphs] = list(s.run(cfg, meshes=False))
+    eager, graphed = runs[False], runs[True]
+    assert len(eager) == len(graphed) == 3
+    for a, b in zip(eager[1:], graphed[1:]):
+        torch.testing.assert_close(b.handles, a.handles, rtol=0, atol=5e-3)
+        for k in ("motion", "structure", "semantic"):
+            assert b.losses[k] == pytest.approx(a.losses[k], rel=0.05 if b.iteration == 1 else 0.1, abs=1e-4), k
 
 
 def test_value_checks_are_on_between_iterations(chair):

@@ -314,8 +314,12 @@ def test_its_counts_after_the_metrics_jacobian(tmp_path, monkeypatch, says):
         messages = []
         monkeypatch.setattr(srv, "_message", lambda text, *a, **k: messages.append(text))
         assert srv.request_run() and srv.wait_idle(20)
+        # with the Jacobian said, the count starts again at iteration 1 (no iteration counted there yet); without,
+        # iteration 1 already counts one, over the Jacobian's 0.6 s and more
+        first = srv.history[1]["it_s"]
+        assert (first == 0.0) if says else (0 < first < 1 / 0.6), first
         its = srv.history[-1]["it_s"]
-        assert (its > 12) if says else (0 < its < 9.1), its  # 5 iterations in 0.05 s (and the frames), or 6 in 0.66 s
+        assert (its > 9.1) if says else (0 < its < 9.1), its  # 5 iterations in 0.05 s and the frames', or 6 in 0.66 s
         assert any("takes its Jacobian" in m for m in messages) == says
     finally:
         srv.stop()

@@ -41,6 +41,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Iterator
@@ -1295,9 +1296,13 @@ class EditSession:
     def metric_takes_jacobian(self, config: EditConfig) -> bool:
         """Whether a run of the current drag with ``config`` takes the far-field metric's Jacobian (after its
         iteration 0): the metric on (``structure`` and ``far_metric`` > 0), a far field to take it of (a hold point
-        beyond ``hold_radius`` of the drag) and no Jacobian of this drag and far field kept from an earlier run."""
+        beyond ``hold_radius`` of the drag), a run that goes past iteration 0 (``max_iters`` > 0, the handles not
+        within ``stop_distance``) and no Jacobian of this drag and far field kept from an earlier run."""
         drag = self._drag
-        if drag is None or not (config.structure and config.far_metric > 0):
+        if drag is None or not (config.structure and config.far_metric > 0) or config.max_iters == 0:
+            return False
+        dist = _distances(drag)
+        if dist.numel() and float(dist.max()) <= config.stop_distance:  # the run stops at iteration 0: reached
             return False
         if self._hold_setup(drag, config)[2].numel() == 0:
             return False
@@ -1307,10 +1312,12 @@ class EditSession:
                      batch: int | None = None) -> torch.Tensor:
         """J of the far-field metric (``EditConfig.far_metric``) for the current drag at the current latent:
         (lattice points x their lattice, then ``far_metric_empty``'s points, if any; optimised latent coordinates),
-        the far-field SDF weighted by the square root of each point's ramp, by forward differences of ``step`` (one generator pass per coordinate, ``batch``
-        of them in one batched pass; None: 32 on CUDA, where a single pass is launch-bound (10 times quicker than
-        batch 1 on an H200), and 1 elsewhere: on the CPU batch 4 saves a quarter, but any batch changes J by its
-        rounding, and the CPU's metric runs of the twenty-first session reproduce bit for bit with batch 1)."""
+        the far-field SDF weighted by the square root of each point's ramp, by forward differences of ``step`` (one
+        generator pass per coordinate). ``batch`` columns go in one batched pass, with an unperturbed row of their
+        own as the base (so rounding that depends on the batch size cancels); a batch the device has no memory for
+        is halved. None: 32 on CUDA, where a single pass is launch-bound (10 times quicker than batch 1 on an
+        H200), and 1 elsewhere: on the CPU batch 4 saves a quarter, but the CPU's metric runs of the twenty-first
+        session reproduce bit for bit with batch 1."""
         if self._drag is None:
             raise EditError("far_jacobian needs a drag: call set_drag first")
         if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
@@ -1323,16 +1330,16 @@ class EditSession:
         g = self.generator
         lattice, s0, r = self._hold_setup(drag, config)
         w = r.sqrt()[:, None].expand(s0.shape).reshape(-1)
-        empty, r_empty = self._empty_setup(drag, config)
-        if empty.shape[0]:  # the empty-space rows (far_metric_empty) after the surface lattice's
-            lattice = torch.cat([lattice, empty])
-            w = torch.cat([w, r_empty.sqrt()])
         start, stop = self._rows(config)
         ws = self._ws_geo
         prefix, suffix = ws[:, :start], ws[:, stop:]
         param = ws[:, start:stop]
         if r.numel() == 0:  # no point beyond hold_radius of the drag: no far field
             return ws.new_zeros((0, param.numel()))
+        empty, r_empty = self._empty_setup(drag, config)
+        if empty.shape[0]:  # the empty-space rows (far_metric_empty) after the surface lattice's
+            lattice = torch.cat([lattice, empty])
+            w = torch.cat([w, r_empty.sqrt()])
 
         def far(p):  # p: (b, rows, w_dim) -> (b, far-field values)
             b = p.shape[0]
@@ -1341,24 +1348,36 @@ class EditSession:
 
         if batch is None:
             batch = 32 if lattice.is_cuda else 1
+        n = param.numel()
+        cols = []
         with torch.no_grad(), _ieee_float32():
-            base = far(param)[0]
-            n = param.numel()
-            cols = []
-            for j0 in range(0, n, batch):
+            base = far(param)[0] if batch == 1 else None
+            j0 = 0
+            while j0 < n:
                 if stoppable and self._stop:
                     return None
                 j = torch.arange(j0, min(n, j0 + batch), device=param.device)
-                q = param.reshape(1, -1).repeat(j.numel(), 1)
-                q[torch.arange(j.numel(), device=q.device), j] += step
-                cols.append(((far(q.reshape(-1, *param.shape[1:])) - base) / step).T)
-        return torch.cat(cols, 1) if cols else base.new_zeros((base.numel(), 0))
+                # a batch's own unperturbed row (row 0) is its base: rounding that depends on the batch size cancels
+                q = param.reshape(1, -1).repeat(j.numel() + (base is None), 1)
+                q[torch.arange(j.numel(), device=q.device) + (base is None), j] += step
+                try:
+                    out = far(q.reshape(-1, *param.shape[1:]))
+                except torch.cuda.OutOfMemoryError:
+                    if batch == 1:
+                        raise
+                    batch = max(1, batch // 2)  # a smaller GPU: halve the batch and take these columns again
+                    torch.cuda.empty_cache()
+                    continue
+                d = out - base if base is not None else out[1:] - out[:1]
+                cols.append((d / step).T)
+                j0 += j.numel()
+        return torch.cat(cols, 1) if cols else lattice.new_zeros((w.numel(), 0))
 
     def _metric_key(self, config: EditConfig) -> tuple:
         """What the far-field metric's Jacobian of a drag depends on besides the drag (its far field and rows)."""
+        empty = (config.far_metric_empty, config.far_metric_empty_points) if config.far_metric_empty > 0 else None
         return ("metric", config.hold_points, config.hold_radius, config.seed, config.structure_patch_radius,
-                config.structure_patch_spacing, self._rows(config), config.far_metric_empty,
-                config.far_metric_empty_points)
+                config.structure_patch_spacing, self._rows(config), empty)
 
     def _far_metric(self, drag: _Drag, config: EditConfig) -> torch.Tensor | None:
         """The far-field metric's gradient filter ``e (J^T J / m + e I)^-1`` (``EditConfig.far_metric``). J is
@@ -1714,17 +1733,31 @@ def path_distance(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor
     return (ap - t[..., None] * ab[None]).norm(dim=-1).min(1).values
 
 
+_IEEE_LOCK = threading.Lock()
+_IEEE_DEPTH = 0
+_IEEE_SAVED: tuple = ()
+
+
 @contextlib.contextmanager
 def _ieee_float32():
     """Full float32 in cuDNN's convolutions and in matmuls (no TF32) inside, as before outside. TF32 keeps 10 bits of
     mantissa: a forward difference of 1e-3 on the SDF is then rounding. On an H200 (twenty-second session) J with
     TF32 was 108 % of autograd's J^T u away from it, without 1.8-2.6 % (the CPU's: 1.8 %)."""
-    conv, mm = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    global _IEEE_DEPTH, _IEEE_SAVED
+    with _IEEE_LOCK:  # nested or concurrent uses: the first one in saves the settings, the last one out restores them
+        if _IEEE_DEPTH == 0:
+            _IEEE_SAVED = (torch.backends.cudnn.allow_tf32, torch.get_float32_matmul_precision())
+            torch.backends.cudnn.allow_tf32 = False
+            torch.set_float32_matmul_precision("highest")
+        _IEEE_DEPTH += 1
     try:
         yield
     finally:
-        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = conv, mm
+        with _IEEE_LOCK:
+            _IEEE_DEPTH -= 1
+            if _IEEE_DEPTH == 0:
+                torch.backends.cudnn.allow_tf32 = _IEEE_SAVED[0]
+                torch.set_float32_matmul_precision(_IEEE_SAVED[1])
 
 
 def _path_ramp(points: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor, radius: float) -> torch.Tensor:
