@@ -1225,6 +1225,20 @@ def test_far_jacobian_on_cuda_against_autograd():
     assert torch.backends.cudnn.allow_tf32 and torch.get_float32_matmul_precision() == "highest"  # put back
 
 
+def _cuda_edit_eager_and_graphed(**config):
+    """The CUDA whole-loop tests' edit (the chair of seed 3, its top vertex dragged 0.05 up; ToW3D with ``config``),
+    run eager and with every graph: ((session, states) eager, (session, states) graphed)."""
+    model = load_default("chair", device="cuda:0")
+    runs = []
+    for graphs in (False, True):
+        s = EditSession(model, seed=3)
+        v = s.mesh.verts
+        h = v[v[:, 1].argmax()]
+        s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
+        runs.append((s, list(s.run(config_for_method("tow3d", cuda_graphs=graphs, **config), meshes=False))))
+    return runs
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
 def test_edit_loop_graphs_match_eager_on_cuda():
     """A ToW3D edit on CUDA with every graph (synthesis, tracking, structure solve, encoder) against the same
@@ -1240,18 +1254,8 @@ def test_edit_loop_graphs_match_eager_on_cuda():
     0.077-0.088 eager and 0.082-0.270 graphed, at iteration 2 0.056 and 0.177 for two eager runs; structure losses
     0.00058-0.00086; every run's handles within 0.0023 of the first's. The test below compares the losses too, with
     an optimiser that does not amplify rounding."""
-    model = load_default("chair", device="cuda:0")
-    runs = {}
-    for graphs in (False, True):
-        s = EditSession(model, seed=3)
-        v = s.mesh.verts
-        h = v[v[:, 1].argmax()]
-        s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
-        # hold_retry off: a 4-iteration drag does not finish, and the retry would run 4 more from the first shape
-        cfg = config_for_method("tow3d", max_iters=4, cuda_graphs=graphs, hold_retry=False)
-        states = list(s.run(cfg, meshes=False))
-        runs[graphs] = (s, states)
-    (se, eager), (sg, graphed) = runs[False], runs[True]
+    # hold_retry off: a 4-iteration drag does not finish, and the retry would run 4 more from the first shape
+    (se, eager), (sg, graphed) = _cuda_edit_eager_and_graphed(max_iters=4, hold_retry=False)
     assert len(eager) == len(graphed) == 5
     for a, b in zip(eager, graphed):
         # a tracked handle may pick a neighbouring lattice candidate (0.004 apart); the drag step is 0.01
@@ -1278,17 +1282,9 @@ def test_edit_loop_graphs_match_eager_without_sign_steps_on_cuda():
     Written in the twenty-second session, after its GPU time: the graphed runs' semantic losses at iteration 1
     (0.082-0.270) sat apart from the eager ones (0.077-0.088), which per-coordinate Adam's amplified rounding
     explains but a fault in a graph would too; this test tells them apart. Not yet run on a GPU."""
-    model = load_default("chair", device="cuda:0")
-    runs = {}
-    for graphs in (False, True):
-        s = EditSession(model, seed=3)
-        v = s.mesh.verts
-        h = v[v[:, 1].argmax()]
-        s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
-        cfg = config_for_method("tow3d", max_iters=2, cuda_graphs=graphs, hold_retry=False, far_metric=0.1,
-                                rows=(12, None), hold_points=48)  # METRIC's quick Jacobian, the semantic term on
-        runs[graphs] = list(s.run(cfg, meshes=False))
-    eager, graphed = runs[False], runs[True]
+    # METRIC's quick Jacobian, with the semantic term on
+    (_, eager), (_, graphed) = _cuda_edit_eager_and_graphed(max_iters=2, hold_retry=False, far_metric=0.1,
+                                                            rows=(12, None), hold_points=48)
     assert len(eager) == len(graphed) == 3
     for a, b in zip(eager[1:], graphed[1:]):
         torch.testing.assert_close(b.handles, a.handles, rtol=0, atol=5e-3)
