@@ -817,8 +817,7 @@ class EditSession:
         """One run: the attempt with the config; with the far-field hold or metric on and ``hold_retry``, an attempt
         that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the hold alone, then neither;
         or neither), from the shape this run started from."""
-        if config.structure and config.far_metric > 0 and self._hold_setup(drag, config)[2].numel() == 0:
-            config = config.replace(far_metric=0.0)  # no far field to filter: the metric would change nothing
+        config = self._metric_config(drag, config)
         attempts = [config] + retry_configs(config)
         if len(attempts) > 1:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
@@ -1299,14 +1298,22 @@ class EditSession:
         beyond ``hold_radius`` of the drag), a run that goes past iteration 0 (``max_iters`` > 0, the handles not
         within ``stop_distance``) and no Jacobian of this drag and far field kept from an earlier run."""
         drag = self._drag
-        if drag is None or not (config.structure and config.far_metric > 0) or config.max_iters == 0:
+        if drag is None or config.max_iters == 0:
+            return False
+        config = self._metric_config(drag, config)  # the metric as the run uses it
+        if not (config.structure and config.far_metric > 0):
             return False
         dist = _distances(drag)
         if dist.numel() and float(dist.max()) <= config.stop_distance:  # the run stops at iteration 0: reached
             return False
-        if self._hold_setup(drag, config)[2].numel() == 0:
-            return False
         return drag.setup.get("metric_key") != self._metric_key(config)
+
+    def _metric_config(self, drag: _Drag, config: EditConfig) -> EditConfig:
+        """``config`` as a run of ``drag`` uses it: the far-field metric off where no hold point lies beyond
+        ``hold_radius`` of the drag (no far field to filter: the metric would change nothing)."""
+        if config.structure and config.far_metric > 0 and self._hold_setup(drag, config)[2].numel() == 0:
+            return config.replace(far_metric=0.0)
+        return config
 
     def far_jacobian(self, config: EditConfig | None = None, step: float = 1e-3,
                      batch: int | None = None) -> torch.Tensor:
