@@ -3,10 +3,12 @@
 (max - min) within each group and between the groups' means. tests/test_edit.py's whole-loop graphs test compares
 one graphed run with one eager run; this measures what tolerance that comparison needs.
 
-    python examples/loop_spread.py --device cuda:0 [--runs 2] [--iters 4] [--no-tf32] [--json out.json]
+    python examples/loop_spread.py --device cuda:0 [--runs 2] [--iters 4] [--no-tf32] [--set KEY=VALUE]
+        [--json out.json]
 
 ``--no-tf32`` turns TF32 off in cuDNN's convolutions for every run (torch leaves it on), to see how much of the
-spread is TF32's.
+spread is TF32's. ``--set`` overrides EditConfig fields as ``tow3d edit --set`` does, e.g. ``--set far_metric=0.1``
+for the metric's optimiser (ScalarAdam), which steps along the gradient instead of lr sign(g).
 
 The edit is the test's: the chair of seed 3, its top vertex dragged 0.05 up, ``hold_retry`` off.
 """
@@ -22,14 +24,14 @@ import torch
 KEYS = ("motion", "structure", "semantic", "hold", "total")
 
 
-def one(model, graphs: bool, iters: int) -> list[dict]:
+def one(model, graphs: bool, iters: int, overrides: dict) -> list[dict]:
     from tow3d_warp.edit import EditSession, config_for_method
 
     s = EditSession(model, seed=3)
     v = s.mesh.verts
     h = v[v[:, 1].argmax()]
     s.set_drag(h[None], (h + torch.tensor([0.0, 0.05, 0.0], device=h.device))[None])
-    cfg = config_for_method("tow3d", max_iters=iters, cuda_graphs=graphs, hold_retry=False)
+    cfg = config_for_method("tow3d", **{"max_iters": iters, "cuda_graphs": graphs, "hold_retry": False, **overrides})
     return [{"iteration": st.iteration, "losses": {k: float(st.losses.get(k, float("nan"))) for k in KEYS},
              "handles": st.handles.detach().cpu().reshape(-1).tolist()} for st in s.run(cfg, meshes=False)]
 
@@ -40,8 +42,16 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=2)
     p.add_argument("--iters", type=int, default=4)
     p.add_argument("--no-tf32", action="store_true", help="full float32 convolutions in every run")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="EditConfig override for every run (not max_iters, cuda_graphs), e.g. --set far_metric=0.1")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    from tow3d_warp.edit import EditError, parse_overrides
+
+    try:
+        overrides = parse_overrides(args.set, exclude=("keep", "structure", "semantic", "max_iters", "cuda_graphs"))
+    except EditError as e:
+        p.error(str(e))
     if args.no_tf32:
         torch.backends.cudnn.allow_tf32 = False
     if args.runs < 1 or args.iters < 1:
@@ -49,9 +59,9 @@ def main(argv=None) -> int:
     from tow3d_warp.models import load_default
 
     model = load_default("chair", torch.device(args.device))
-    groups = {g: [one(model, g, args.iters) for _ in range(args.runs)] for g in (False, True)}
+    groups = {g: [one(model, g, args.iters, overrides) for _ in range(args.runs)] for g in (False, True)}
     print(f"# {args.runs} eager and {args.runs} graphed runs of a {args.iters}-iteration ToW3D edit, TF32 "
-          f"{'off' if args.no_tf32 else 'as torch leaves it'}, on {args.device}"
+          f"{'off' if args.no_tf32 else 'as torch leaves it'}, overrides {overrides or 'none'}, on {args.device}"
           + (f" ({torch.cuda.get_device_name(args.device)})" if torch.device(args.device).type == "cuda" else ""))
     n = min(len(r) for g in groups.values() for r in g)  # a run that reached its targets stopped early
     for i in range(n):
@@ -67,7 +77,8 @@ def main(argv=None) -> int:
               f"{max(float((x - hs[0]).abs().max()) for x in hs):.5f}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": args.device, "command": " ".join(sys.argv),
+            json.dump({"device": args.device, "overrides": {k: list(v) if isinstance(v, tuple) else v
+                                                             for k, v in overrides.items()}, "command": " ".join(sys.argv),
                        "eager": groups[False], "graphed": groups[True]}, f, indent=1)
     return 0
 
