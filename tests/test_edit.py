@@ -1277,19 +1277,29 @@ def test_edit_loop_graphs_match_eager_on_cuda():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
 def test_edit_loop_graphs_match_eager_without_sign_steps_on_cuda():
     """The whole-loop comparison above with the far-field metric on, whose optimiser (ScalarAdam) steps along the
-    gradient instead of lr sign(g): no amplification of rounding, so the graphed and the eager edit must agree in
-    the losses of iterations 1 and 2 (the shove's structure and semantic terms included), not only in the handles.
-    Written in the twenty-second session, after its GPU time: the graphed runs' semantic losses at iteration 1
-    (0.082-0.270) sat apart from the eager ones (0.077-0.088), which per-coordinate Adam's amplified rounding
-    explains but a fault in a graph would too; this test tells them apart. Not yet run on a GPU."""
+    gradient instead of lr sign(g), so that rounding is not amplified: the graphed and the eager edit must agree in
+    the drag and structure losses of iterations 1 and 2, not only in the handles. Both run with TF32 off
+    (``_ieee_float32``), so that the graphed encoder's TF32 rounding is not compared with the eager one's.
+
+    Measured (H200, twenty-third session, examples/loop_spread.py with this edit, three runs of each; the first
+    version of this test failed on the semantic loss): motion 0.0150543 at iteration 1 in every run, 0.01506-0.01508
+    at iteration 2; structure 0.000136-0.000142 and 0.000122-0.000126 eager, 0.000139-0.000142 and
+    0.000125-0.000126 graphed. The semantic loss is not stable enough to compare closely in any mode: at iteration
+    1 eager 0.0019-0.0033 and graphed 0.0023-0.0034 with TF32 off (the CPU: 0.0018), eager 0.0072-0.0075 and
+    graphed 0.0063-0.0069 with TF32 on, with the latent, the motion and structure losses the same to 5 digits. So
+    it is only checked to be of the eager run's size (a graph replaying a stale render or embedding would give 0)."""
+    from tow3d_warp.edit import _ieee_float32
+
     # METRIC's quick Jacobian, with the semantic term on
-    (_, eager), (_, graphed) = _cuda_edit_eager_and_graphed(max_iters=2, hold_retry=False, far_metric=0.1,
-                                                            rows=(12, None), hold_points=48)
+    with _ieee_float32():
+        (_, eager), (_, graphed) = _cuda_edit_eager_and_graphed(max_iters=2, hold_retry=False, far_metric=0.1,
+                                                                rows=(12, None), hold_points=48)
     assert len(eager) == len(graphed) == 3
     for a, b in zip(eager[1:], graphed[1:]):
         torch.testing.assert_close(b.handles, a.handles, rtol=0, atol=5e-3)
-        for k in ("motion", "structure", "semantic"):
-            assert b.losses[k] == pytest.approx(a.losses[k], rel=0.05 if b.iteration == 1 else 0.1, abs=1e-4), k
+        assert b.losses["motion"] == pytest.approx(a.losses["motion"], rel=1e-4 if b.iteration == 1 else 2e-3)
+        assert b.losses["structure"] == pytest.approx(a.losses["structure"], rel=0.1)
+        assert a.losses["semantic"] / 3 < b.losses["semantic"] < 3 * a.losses["semantic"]
 
 
 def test_value_checks_are_on_between_iterations(chair):
