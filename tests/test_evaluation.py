@@ -323,9 +323,13 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         assert e["mesh"]["hausdorff"] == pytest.approx(max(dab.max(), dba.max()), rel=1e-6)
     report = (out / "report.md").read_text()
     assert f"warp-lang {warp.__version__}, torch {torch.__version__}, numpy {np.__version__}" in report
-    dg = runner_mod.edit_defaults_digest
-    assert (f"EditConfig defaults digest per method: drag3d `{dg('drag3d')}`, structure-only `{dg('structure-only')}`, "
-            f"semantic-only `{dg('semantic-only')}`, tow3d `{dg('tow3d')}`.") in report
+    over = {"n_structure": 32, "view_resolution": 64}  # _args's --set
+    cd = runner_mod.edit_config_digest
+    assert ("EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, with "
+            f"the overrides named): drag3d `{cd('drag3d', over)}` (n_structure=32, view_resolution=64), "
+            f"structure-only `{cd('structure-only', over)}` (n_structure=32, view_resolution=64), semantic-only "
+            f"`{cd('semantic-only', over)}` (n_structure=32, view_resolution=64), tow3d `{cd('tow3d', over)}` "
+            "(n_structure=32, view_resolution=64).") in report
     for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
                     "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |",
                     "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached | all tasks, 1 |"):
@@ -344,13 +348,24 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     # so is a resume after a change of the engine's EditConfig defaults (not only of --set overrides)
     digest = runner_mod.edit_defaults_digest
     was = digest("drag3d")
-    monkeypatch.setattr(runner_mod, "edit_defaults_digest", lambda m: "0" * 12 if m == "tow3d" else digest(m))
+    real_cd = runner_mod.edit_config_digest
+    monkeypatch.setattr(runner_mod, "edit_config_digest",
+                        lambda m, over=None: "0" * 12 if m == "tow3d" else real_cd(m, over))
     assert eval_main(_args(out)) == 2
-    assert (f"its tow3d entries were computed with other EditConfig defaults (digest {digest('tow3d')}; this "
-            f"engine's are 000000000000); use another --out" in capsys.readouterr().err)
+    assert (f"its tow3d entries were computed with another EditConfig (digest {cd('tow3d', over)}; this run's, "
+            f"the engine's defaults with its --set overrides, is 000000000000); use another --out"
+            in capsys.readouterr().err)
     # ... while the report alone, which runs no edit, is still written from it
     assert eval_main(_args(out, "--report-only")) == 0
-    monkeypatch.setattr(runner_mod, "edit_defaults_digest", digest)
+    monkeypatch.setattr(runner_mod, "edit_config_digest", real_cd)
+    # so is a resume with an override that ToW3D reads (its entry ran without it) ...
+    assert eval_main(_args(out, "--set", f"far_metric={0.0 if EditConfig().far_metric else 0.1}")) == 2
+    assert (f"its tow3d entries were computed with another EditConfig (digest {cd('tow3d', over)}; this run's, "
+            f"the engine's defaults with its --set overrides, is {cd('tow3d', {**over, 'far_metric': 0.0})})"
+            if EditConfig().far_metric else
+            f"its tow3d entries were computed with another EditConfig (digest {cd('tow3d', over)}; this run's, "
+            f"the engine's defaults with its --set overrides, is {cd('tow3d', {**over, 'far_metric': 0.1})})"
+            ) in capsys.readouterr().err
     # the digest follows the defaults; a field only ToW3D reads (shove_balance) changes ToW3D's digest alone
     import tow3d_warp.edit as edit_mod
 
@@ -435,6 +450,8 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     shutil.copytree(out, stale)
     st = json.loads((stale / "results.json").read_text())
     st["settings"]["edit_defaults"] = "f" * 12  # one digest for all, as files before the per-method digests
+    for k in ("edit_config", "edit_overrides"):  # ... which recorded no configuration per method either
+        del st["settings"][k]
     (stale / "results.json").write_text(json.dumps(st))
     fresh = tmp_path / "fresh"
 
@@ -443,16 +460,16 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         args[args.index("--methods") + 1] = methods
         return eval_main(args + [x for d in dirs for x in ("--merge-from", str(d))])
 
+    unknown = ("not known: written before the results recorded the defaults' digest, or with --set overrides under "
+               "other defaults than this engine's")  # (its --set overrides under defaults not this engine's)
     assert merge_into(fresh, "drag3d,tow3d", parts["tow3d"], stale) == 2
-    assert (f"{stale / 'results.json'}: its tow3d entries were computed with other EditConfig defaults (digest "
-            f"ffffffffffff) than those in {parts['tow3d'] / 'results.json'} (digest {digest('tow3d')})"
-            in capsys.readouterr().err)
+    assert (f"{stale / 'results.json'}: its tow3d entries were computed with another EditConfig ({unknown}) than "
+            f"those in {parts['tow3d'] / 'results.json'} (digest {cd('tow3d', over)})" in capsys.readouterr().err)
     assert not (fresh / "results.json").exists()
     assert merge_into(fresh, "tow3d", parts["tow3d"]) == 0
     assert merge_into(fresh, "drag3d,tow3d", stale) == 2
-    assert (f"{stale / 'results.json'}: its tow3d entries were computed with other EditConfig defaults (digest "
-            f"ffffffffffff) than those in {fresh / 'results.json'} (digest {digest('tow3d')})"
-            in capsys.readouterr().err)
+    assert (f"{stale / 'results.json'}: its tow3d entries were computed with another EditConfig ({unknown}) than "
+            f"those in {fresh / 'results.json'} (digest {cd('tow3d', over)})" in capsys.readouterr().err)
     assert merge_into(fresh, "drag3d", stale) == 0
     assert "1 entries merged from 1 folder(s), 2 in all" in capsys.readouterr().out
     assert json.loads((fresh / "results.json").read_text())["settings"]["edit_defaults"] == {
@@ -474,11 +491,13 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "was run with other settings than" in err and "(differ: max_iters)" in err
     bad["settings"]["max_iters"] = 2
-    del bad["settings"]["edit_defaults"]  # a folder from before the digest was recorded
+    for k in ("edit_defaults", "edit_config", "edit_overrides"):  # a folder from before the digest was recorded
+        del bad["settings"][k]
     (parts["tow3d"] / "results.json").write_text(json.dumps(bad))
     assert merge(parts["tow3d"]) == 2
-    assert ("its tow3d entries were computed with other EditConfig defaults (none recorded: written before the "
-            "results recorded the defaults' digest) than those in") in capsys.readouterr().err
+    assert ("its tow3d entries were computed with another EditConfig (not known: written before the results "
+            "recorded the defaults' digest, or with --set overrides under other defaults than this engine's) than "
+            "those in") in capsys.readouterr().err
     assert (merged / "results.json").read_text() == before
     assert merge(tmp_path / "nope") == 2
     assert f"--merge-from {tmp_path / 'nope'}: no results.json there" in capsys.readouterr().err
@@ -820,3 +839,76 @@ def test_gt_drag_handles_every_moving_part():
     np.testing.assert_allclose(snap, np.linalg.norm(np.subtract(handles, h_true), axis=1), atol=1e-5)
     assert max(snap) < 0.02
     np.testing.assert_allclose(np.subtract(targets, handles), [[-0.05, 0, 0], [0.05, 0, 0]], atol=1.2e-5)
+
+
+def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypatch):
+    """A method's entries are identified by the EditConfig its edits ran with (the engine's defaults with the
+    --set overrides it reads), not by defaults and overrides apart: a run with ``--set far_metric=0.1`` has the
+    digest of a later engine whose default it is, Drag3D's entries of such a run merge with Drag3D's of a run
+    without it, and files from before the digest was recorded are read as this engine's defaults with their
+    overrides where their defaults digest is this engine's (else: not known)."""
+    import tow3d_warp.edit as edit_mod
+    from tow3d_warp.evaluation import runner as R
+
+    metric = {"far_metric": 0.1, "far_metric_empty": 0.1}
+    assert all(R.edit_config_digest(m) == R.edit_config_digest(m, {}) == R.edit_defaults_digest(m)
+               for m in R.METHOD_ORDER)
+    # the metric is the structure module's: ToW3D's and structure-only's configuration, not Drag3D's
+    assert [R.edit_config_digest(m, metric) == R.edit_defaults_digest(m) for m in R.METHOD_ORDER] == [
+        True, False, True, False]
+    lr = EditConfig().lr * 2
+    assert R.method_overrides("drag3d", {**metric, "lr": lr}) == {"lr": lr}
+    assert R.method_overrides("tow3d", {**metric, "lr": lr}) == {**metric, "lr": lr}
+    assert R.method_overrides("tow3d", {"lr": EditConfig().lr}) == {}  # an override that is the default
+    with_metric = {m: R.edit_config_digest(m, metric) for m in R.METHOD_ORDER}
+    # an engine whose defaults are those overrides gives the same digests without them
+    real = edit_mod.EditConfig
+    monkeypatch.setattr(edit_mod, "EditConfig", lambda **kw: real(**{**metric, **kw}))
+    assert {m: R.edit_defaults_digest(m) for m in R.METHOD_ORDER} == with_metric
+    monkeypatch.setattr(edit_mod, "EditConfig", real)
+
+    # results files: a header as `tow3d eval` writes it, and one from before the per-method configuration
+    def folder(name, methods, config, legacy=False):
+        settings = R.EvalSettings(out=tmp_path / name, config=config).key()
+        if legacy:
+            settings = {k: v for k, v in settings.items() if k not in ("edit_config", "edit_overrides")}
+        d = tmp_path / name
+        d.mkdir()
+        entries = {f"car-t01/{m}": {"task": "car-t01", "method": m, "status": "ok"} for m in methods}
+        (d / "results.json").write_text(json.dumps({
+            "format": R.RESULTS_FORMAT, "format_version": R.RESULTS_FORMAT_VERSION,
+            "suite": {"name": "default", "digest": "s" * 64}, "models": {"car": "c" * 64}, "settings": settings,
+            "runs": [], "entries": entries}))
+        return d
+
+    plain = folder("plain", ("drag3d",), {})
+    tuned = folder("tuned", ("drag3d", "tow3d"), metric, legacy=True)
+    header = R.ResultsStore.read(tuned / "results.json").header
+    assert R.config_digest_of(header, "tow3d") == with_metric["tow3d"]
+    assert R.config_digest_of(header, "drag3d") == R.edit_defaults_digest("drag3d")
+    assert R.overrides_of(header, "tow3d") == metric and R.overrides_of(header, "drag3d") == {}
+    # the same file after a change of the defaults that tow3d reads: its configuration is no longer known
+    other = json.loads(json.dumps(header))
+    other["settings"]["edit_defaults"]["tow3d"] = "0" * 12
+    assert R.config_digest_of(other, "tow3d") is None
+    other["settings"]["config"] = {}  # without overrides, its configuration is its defaults
+    assert R.config_digest_of(other, "tow3d") == "0" * 12
+
+    # Drag3D from the plain run, ToW3D from the tuned one: merged, with each method's configuration recorded
+    store, added = R.merge_results(tmp_path / "merged", [plain, tuned])
+    assert added == 2 and sorted(store.entries) == ["car-t01/drag3d", "car-t01/tow3d"]
+    s = json.loads((tmp_path / "merged" / "results.json").read_text())["settings"]
+    assert s["edit_config"] == {"drag3d": R.edit_defaults_digest("drag3d"), "tow3d": with_metric["tow3d"]}
+    assert s["edit_overrides"] == {"drag3d": {}, "tow3d": metric}
+    from tow3d_warp.evaluation.report import _config_sentence
+
+    assert _config_sentence(store.header) == (
+        " EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, with the "
+        f"overrides named): drag3d `{R.edit_defaults_digest('drag3d')}` (the defaults), tow3d "
+        f"`{with_metric['tow3d']}` (far_metric=0.1, far_metric_empty=0.1).")
+    # ToW3D entries of another configuration are refused, naming both
+    other_tow = folder("other", ("tow3d",), {"far_metric": 0.2})
+    with pytest.raises(R.EvalError, match=re.escape(
+            f"its tow3d entries were computed with another EditConfig (digest "
+            f"{R.edit_config_digest('tow3d', {'far_metric': 0.2})}) than those in")):
+        R.merge_results(tmp_path / "merged", [other_tow])

@@ -173,9 +173,11 @@ def _main(p, args, argv) -> int:
             was = ResultsStore.read(first).header.get("settings") or {}
         except EvalError as exc:
             raise _UsageError(str(exc)) from None
-        # the engine's defaults digest is not a flag (and the report runs no edit): merging checks it per folder
-        now = {k: v for k, v in settings.key().items() if k != "edit_defaults"}
-        was = {k: v for k, v in was.items() if k != "edit_defaults"}
+        # the EditConfig (the engine's defaults, --set) is per method, and the report runs no edit: merging checks
+        # it per folder and method
+        from .runner import _without_defaults
+
+        now, was = _without_defaults(settings.key()), _without_defaults(was)
         if was != now:
             diff = [f"{k} {was.get(k)!r} there, {now.get(k)!r} here"
                     for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]

@@ -704,11 +704,25 @@ def _x100(v):
     return None if v is None else 100 * v
 
 
-def _defaults_sentence(d) -> str:
-    """The EditConfig defaults digest(s) of a results header, for the report's settings line."""
-    if isinstance(d, dict) and d:
-        return " EditConfig defaults digest per method: " + ", ".join(f"{m} `{v}`" for m, v in d.items()) + "."
-    return f" EditConfig defaults digest `{d}`." if d else ""
+def _config_sentence(header: dict) -> str:
+    """The EditConfig of each method of a results header, for the report's settings line: the digest of the
+    configuration its edits ran with (``runner.edit_config_digest``) and the overrides it reads."""
+    from .runner import METHOD_ORDER, config_digest_of, overrides_of
+
+    s = header.get("settings") or {}
+    rec = s.get("edit_config") if isinstance(s.get("edit_config"), dict) else s.get("edit_defaults")
+    if not rec:
+        return ""
+    if not isinstance(rec, dict):  # files from before the per-method digests: one for all
+        return f" EditConfig defaults digest `{rec}`."
+    parts = []
+    for m in sorted(rec, key=lambda m: METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER)):
+        over = overrides_of(header, m)
+        d = config_digest_of(header, m)
+        parts.append(f"{m} `{d if d is not None else 'not known'}` ("
+                     + (", ".join(f"{k}={v}" for k, v in over.items()) if over else "the defaults") + ")")
+    return (" EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, "
+            "with the overrides named): " + ", ".join(parts) + ".")
 
 
 def _command(run) -> str:
@@ -751,10 +765,9 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
         L.append(f"- Entries come from several devices ({', '.join(devices)}): compare wall times per device only.")
     k = store.header.get("settings") or {}
     L += ["", (f"Settings: max_iters {k.get('max_iters')}, {k.get('n_views')} evaluation views at "
-               f"{k.get('render_resolution')} px, {k.get('surface_points')} surface samples per mesh, EditConfig "
-               f"overrides {k.get('config') or 'none'}, FD reference {settings.fd_samples} unedited samples x "
-               f"{settings.n_views} views per category."
-               + _defaults_sentence(k.get("edit_defaults"))), ""]
+               f"{k.get('render_resolution')} px, {k.get('surface_points')} surface samples per mesh, FD reference "
+               f"{settings.fd_samples} unedited samples x {settings.n_views} views per category."
+               + _config_sentence(store.header)), ""]
     L += ["Metric definitions (details in `tow3d_warp/evaluation/metrics_image.py` and `report.py`):", "",
           "- Images: the edited and the original mesh rendered from the same evaluation views (azimuths 30 + 60 k "
           "degrees, elevation 25, between the semantic loss's views). PSNR and SSIM (Wang et al.: Gaussian "

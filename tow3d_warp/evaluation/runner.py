@@ -101,18 +101,24 @@ class EvalSettings:
     progress: bool = True
 
     def key(self) -> dict:
-        """The settings that change an entry's numbers (a resumed run must match them). ``edit_defaults`` holds,
-        per method, a digest of the engine's EditConfig defaults as that method reads them, so that a method's
-        entries from before a change of a default (not only of ``--set`` overrides) are not mixed with later ones."""
+        """The settings that change an entry's numbers (a resumed run must match them). ``edit_config`` holds, per
+        method, a digest of the EditConfig its edits run with (the engine's defaults with the ``--set`` overrides
+        ``config``, as that method reads them), so that a method's entries are only mixed with entries of the same
+        configuration, whether it came from the defaults or from overrides (a run with ``--set far_metric=0.1``
+        and a later one whose defaults have it give the same digest); ``edit_defaults`` records the defaults'
+        digests alone, and ``edit_overrides`` the overrides each method reads."""
         return {"max_iters": self.max_iters, "n_views": self.n_views, "render_resolution": self.render_resolution,
                 "surface_points": self.surface_points, "config": dict(sorted(self.config.items())),
                 "lpips": self.lpips_weights is not None,
-                "edit_defaults": {m: edit_defaults_digest(m) for m in METHOD_ORDER}}
+                "edit_defaults": {m: edit_defaults_digest(m) for m in METHOD_ORDER},
+                "edit_config": {m: edit_config_digest(m, self.config) for m in METHOD_ORDER},
+                "edit_overrides": {m: method_overrides(m, self.config) for m in METHOD_ORDER}}
 
 
 def _defaults_note(digest) -> str:
     return (f"digest {digest}" if digest is not None
-            else "none recorded: written before the results recorded the defaults' digest")
+            else "not known: written before the results recorded the defaults' digest, or with --set overrides "
+                 "under other defaults than this engine's")
 
 
 # EditConfig fields that only some methods read, left out of the other methods' digests: a change of one of them
@@ -130,17 +136,40 @@ METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",),
 INERT_UNLESS = {"hold_": (("hold_weight", 0.0), ("far_metric", 0.0)), "far_metric": (("far_metric", 0.0),)}
 
 
-def edit_defaults_digest(method: str) -> str:
-    """12 hex digits of the sha256 of the default EditConfig as ``method`` reads it (its JSON, without the
-    method switches, the fields of METHOD_ONLY_FIELDS that are not the method's and those INERT_UNLESS finds
-    switched off)."""
+def _read_fields(full: dict, method: str) -> dict:
+    """The fields of an EditConfig's dict that ``method`` reads: without the method switches, the fields of
+    METHOD_ONLY_FIELDS that are not the method's and those INERT_UNLESS finds switched off."""
+    inert = [p for p, switches in INERT_UNLESS.items() if all(full.get(k) == off for k, off in switches)]
+    return {k: v for k, v in full.items() if k not in ("structure", "semantic", "method")
+            and method in METHOD_ONLY_FIELDS.get(k, (method,)) and not any(k.startswith(p) for p in inert)}
+
+
+def _with_overrides(overrides) -> dict:
+    """The engine's default EditConfig with ``overrides`` (EvalSettings.config) applied, as a dict."""
     from ..edit import EditConfig
 
-    full = EditConfig().to_dict()
-    inert = [p for p, switches in INERT_UNLESS.items() if all(full.get(k) == off for k, off in switches)]
-    d = {k: v for k, v in full.items() if k not in ("structure", "semantic", "method")
-         and method in METHOD_ONLY_FIELDS.get(k, (method,)) and not any(k.startswith(p) for p in inert)}
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in (overrides or {}).items()}
+    return EditConfig().replace(**kw).to_dict() if kw else EditConfig().to_dict()
+
+
+def edit_config_digest(method: str, overrides=None) -> str:
+    """12 hex digits of the sha256 of the EditConfig ``method``'s edits run with (the engine's defaults with
+    ``overrides``), as the method reads it (``_read_fields``). Without overrides: ``edit_defaults_digest``."""
+    d = _read_fields(_with_overrides(overrides), method)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def edit_defaults_digest(method: str) -> str:
+    """12 hex digits of the sha256 of the default EditConfig as ``method`` reads it (``_read_fields``)."""
+    return edit_config_digest(method)
+
+
+def method_overrides(method: str, overrides) -> dict:
+    """The ``overrides`` that change what ``method`` reads (for the report: e.g. a far-field metric override is
+    ToW3D's and structure-only's, not Drag3D's)."""
+    full, base = _read_fields(_with_overrides(overrides), method), _read_fields(_with_overrides(None), method)
+    return {k: v for k, v in sorted((overrides or {}).items())
+            if k in full and (k not in base or full[k] != base[k])}
 
 
 def defaults_digest_of(header: dict, method: str) -> str | None:
@@ -150,8 +179,39 @@ def defaults_digest_of(header: dict, method: str) -> str | None:
     return d.get(method) if isinstance(d, dict) else d
 
 
+def config_digest_of(header: dict, method: str) -> str | None:
+    """The digest of the EditConfig a results header's ``method`` entries ran with (``edit_config_digest``): as
+    recorded, or for files written before it was (``edit_defaults`` and the overrides ``config`` only) their
+    defaults digest where they had no overrides, and where they had some, the digest of this engine's defaults
+    with them if those defaults are the file's (same defaults digest). None where it cannot be known.
+
+    The defaults digest leaves out fields that are inert (INERT_UNLESS) at the defaults, so an old file with
+    overrides that switch such fields on is read as if their defaults were this engine's too."""
+    s = header.get("settings") or {}
+    rec = s.get("edit_config")
+    if isinstance(rec, dict) and method in rec:
+        return rec[method]
+    d = defaults_digest_of(header, method)
+    over = s.get("config") or {}
+    if d is None or not over:
+        return d
+    return edit_config_digest(method, over) if d == edit_defaults_digest(method) else None
+
+
+def overrides_of(header: dict, method: str) -> dict:
+    """The overrides a header's ``method`` entries ran with (``method_overrides``), as recorded or derived."""
+    s = header.get("settings") or {}
+    rec = s.get("edit_overrides")
+    if isinstance(rec, dict) and method in rec:
+        return dict(rec[method])
+    return method_overrides(method, s.get("config"))
+
+
 def _without_defaults(settings) -> dict:
-    return {k: v for k, v in (settings or {}).items() if k != "edit_defaults"}
+    """The settings every entry of a folder shares: those without the per-method EditConfig (its digests and its
+    overrides, compared per method)."""
+    return {k: v for k, v in (settings or {}).items()
+            if k not in ("edit_defaults", "edit_config", "edit_overrides", "config")}
 
 
 def entry_key(task_id: str, method: str) -> str:
@@ -270,10 +330,11 @@ class ResultsStore:
                 raise EvalError(f"{path}: its {cat} entries were computed with another {cat} model (sha256 "
                                 f"{was[:12]}, now {sha[:12]}); use another --out")
         for m in sorted({e.get("method") for e in store.entries.values()} - {None}):
-            was, now = defaults_digest_of(old, m), defaults_digest_of(new, m)
+            was, now = config_digest_of(old, m), config_digest_of(new, m)
             if was != now:
-                raise EvalError(f"{path}: its {m} entries were computed with other EditConfig defaults ("
-                                f"{_defaults_note(was)}; this engine's are {now}); use another --out")
+                raise EvalError(f"{path}: its {m} entries were computed with another EditConfig ("
+                                f"{_defaults_note(was)}; this run's, the engine's defaults with its --set overrides, "
+                                f"is {now}); use another --out")
         a, b = _without_defaults(old.get("settings")), _without_defaults(new["settings"])
         if a != b:
             diff = [f"{k} {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(set(a) | set(b))
@@ -734,9 +795,11 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     else:
         raise EvalError("nothing to merge: give at least one result folder other than --out")
     entries, runs, models = dict(store.entries), list(store.runs), dict(store.header.get("models") or {})
-    # the defaults digest of each method's entries, and the file it was first seen in
-    digests = {e["method"]: (defaults_digest_of(store.header, e["method"]), target_path)
+    # the EditConfig digest of each method's entries, and the file it was first seen in; the defaults digest and
+    # the overrides of that file
+    digests = {e["method"]: (config_digest_of(store.header, e["method"]), target_path)
                for e in entries.values() if "method" in e}
+    recorded = {m: (defaults_digest_of(store.header, m), overrides_of(store.header, m)) for m in digests}
     added: list[tuple[Path, str]] = []  # (source folder, file stem) of every entry taken
     for src, folder in zip(srcs, folders):
         a, b = store.header, src.header
@@ -751,11 +814,12 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
                             f"{', '.join(diff)})")
         taken = {k: e for k, e in src.entries.items() if methods is None or e.get("method") in methods}
         for m in sorted({e.get("method") for e in taken.values()} - {None}):
-            d = defaults_digest_of(b, m)
+            d = config_digest_of(b, m)
             if m not in digests:
                 digests[m] = (d, src.path)
+                recorded[m] = (defaults_digest_of(b, m), overrides_of(b, m))
             elif digests[m][0] != d:
-                raise EvalError(f"{src.path}: its {m} entries were computed with other EditConfig defaults "
+                raise EvalError(f"{src.path}: its {m} entries were computed with another EditConfig "
                                 f"({_defaults_note(d)}) than those in {digests[m][1]} "
                                 f"({_defaults_note(digests[m][0])})")
         for cat, sha in (b.get("models") or {}).items():
@@ -798,8 +862,10 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
                     dest = out / sub / f.relative_to(base)
                     if f.is_file() and not dest.exists():
                         _copy_atomic(f, dest)
-    per_method = {m: d for m, (d, _) in sorted(digests.items())}
-    settings = {**(store.header.get("settings") or {}), "edit_defaults": per_method}
+    settings = {**(store.header.get("settings") or {}),
+                "edit_defaults": {m: recorded[m][0] for m in sorted(digests)},
+                "edit_config": {m: d for m, (d, _) in sorted(digests.items())},
+                "edit_overrides": {m: recorded[m][1] for m in sorted(digests)}}
     store.header = {**store.header, "models": models, "settings": settings}
     store.entries, store.runs = entries, runs
     store.save()
