@@ -14,7 +14,8 @@ from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, Sca
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
-FAST = dict(n_views=2, view_resolution=64, n_structure=64, arap_iterations=4)
+# the far-field metric (on by default) off unless a test is about it: its Jacobian takes 768 generator passes
+FAST = dict(n_views=2, view_resolution=64, n_structure=64, arap_iterations=4, far_metric=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -310,7 +311,7 @@ def test_scalar_adam_against_reference():
 
 
 # the far-field metric on, with 4 optimised rows (a Jacobian of 256 columns, quicker to take)
-METRIC = dict(rows=(12, None), hold_points=48, w_sem=0.0, far_metric=0.1)
+METRIC = dict(rows=(12, None), hold_points=48, w_sem=0.0, far_metric=0.1, far_metric_empty=0.0)
 
 
 def test_far_jacobian_against_autograd(chair):
@@ -580,11 +581,11 @@ def test_far_metric_keeps_the_far_field(chair):
         cfg = {**FAST, "hold_points": 48, "w_sem": 0.0, "hold_weight": 0.0, "hold_retry": False, **kw}
         return s, _run(s, config_for_method(method, max_iters=16, **cfg))
 
-    assert EditConfig().far_metric == 0.0  # (an option, off by default)
-    d3, _ = run("drag3d", far_metric=0.1)
+    assert EditConfig().far_metric == 0.1  # (on by default since the twenty-third session)
+    d3, _ = run("drag3d")
     assert "metric_key" not in d3._drag.setup
-    metric, m_states = run("structure-only", far_metric=0.1)
-    free, f_states = run("structure-only")
+    metric, m_states = run("structure-only", far_metric=0.1, far_metric_empty=0.0)
+    free, f_states = run("structure-only", far_metric=0.0)
     ref = config_for_method("structure-only", **{**FAST, "hold_points": 48})
     far_metric, _ = _hold_reference(metric, ref, metric._ws_geo)
     far_free, _ = _hold_reference(free, ref, free._ws_geo)
@@ -1255,7 +1256,7 @@ def test_edit_loop_graphs_match_eager_on_cuda():
     0.00058-0.00086; every run's handles within 0.0023 of the first's. The test below compares the losses too, with
     an optimiser that does not amplify rounding."""
     # hold_retry off: a 4-iteration drag does not finish, and the retry would run 4 more from the first shape
-    (se, eager), (sg, graphed) = _cuda_edit_eager_and_graphed(max_iters=4, hold_retry=False)
+    (se, eager), (sg, graphed) = _cuda_edit_eager_and_graphed(max_iters=4, hold_retry=False, far_metric=0.0)
     assert len(eager) == len(graphed) == 5
     for a, b in zip(eager, graphed):
         # a tracked handle may pick a neighbouring lattice candidate (0.004 apart); the drag step is 0.01
@@ -1293,7 +1294,8 @@ def test_edit_loop_graphs_match_eager_without_sign_steps_on_cuda():
     # METRIC's quick Jacobian, with the semantic term on
     with _ieee_float32():
         (_, eager), (_, graphed) = _cuda_edit_eager_and_graphed(max_iters=2, hold_retry=False, far_metric=0.1,
-                                                                rows=(12, None), hold_points=48)
+                                                                far_metric_empty=0.0, rows=(12, None),
+                                                                hold_points=48)
     assert len(eager) == len(graphed) == 3
     for a, b in zip(eager[1:], graphed[1:]):
         torch.testing.assert_close(b.handles, a.handles, rtol=0, atol=5e-3)
@@ -1313,7 +1315,8 @@ def test_value_checks_are_on_between_iterations(chair):
     planes = torch.zeros(3, 4, 4, 2)
     bad = torch.tensor([[0.0, float("nan"), 0.0]])
     seen = 0
-    for state in s.run(config_for_method("tow3d", max_iters=2, n_views=2, view_resolution=64, hold_retry=False)):
+    for state in s.run(config_for_method("tow3d", max_iters=2, n_views=2, view_resolution=64, hold_retry=False,
+                                         far_metric=0.0)):
         assert not _bridge._SKIP_VALUE_CHECKS.get()
         with pytest.raises(ValueError, match="points contains NaN or Inf values"):
             sample_triplane(planes, bad)

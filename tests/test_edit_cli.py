@@ -40,7 +40,8 @@ def test_stage_frames_equal_states(chair, handle, tmp_path):
     path = tmp_path / "e.usdc"
     states = []
     with TimelineWriter(path, config={"x": 1}) as w:
-        for k, st in enumerate(s.run(config_for_method("structure-only", max_iters=3, n_structure=32))):
+        cfg = config_for_method("structure-only", max_iters=3, n_structure=32, far_metric=0.0)  # the hold alone
+        for k, st in enumerate(s.run(cfg)):
             _write_state(w, k, st)
             states.append(st)
     tl = read_timeline(path)
@@ -78,7 +79,7 @@ def test_edit_cli_end_to_end(handle, tmp_path, capsys):
 def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     out = tmp_path / "held.usdc"
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png",
-                    "--set", "n_structure=32"))
+                    "--set", "n_structure=32", "--set", "far_metric=0"))  # the hold alone
     text = capsys.readouterr().out
     assert rc == 0, text
     assert read_timeline(out).frames == list(range(5))
@@ -93,10 +94,10 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert rc == 0 and tl.frames == [0, 1, 2] and tl.config["hold_weight"] == 0.0 and "hold_retry" not in text
     assert tl.config["far_metric"] == 0.0  # --no-hold turns the metric off too
     assert "stopped at --max-iters 2 before" in text
-    # the metric with the hold: the ladder's three attempts (both, the hold alone, neither), each message once
+    # the metric with the hold (the defaults; a quicker Jacobian): the ladder's three attempts (both, the hold
+    # alone, neither), each message once
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png",
-                    "--set", "n_structure=32", "--set", "far_metric=0.1", "--set", "hold_points=48",
-                    "--set", "rows=12:"))
+                    "--set", "n_structure=32", "--set", "hold_points=48", "--set", "rows=12:"))
     text = capsys.readouterr().out
     assert rc == 0, text
     assert read_timeline(out).frames == list(range(7))

@@ -303,11 +303,12 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     pb = sample_surface(orig.verts.double(), orig.faces, 1500, seed=0)[0].numpy()
     for method in ("drag3d", "tow3d"):
         e = res["entries"][f"car-t01/{method}"]
-        # ToW3D's far-field hold keeps the drag short in 2 iterations: the retry runs 2 more without it
+        # ToW3D's far-field hold and metric keep the drag short in 2 iterations: the retry ladder runs 2 more with
+        # the hold alone, then 2 without either
         retry = method == "tow3d"
         assert e["status"] == "ok" and e["max_iters"] == 2 and e["reached"] is False
-        assert e["iterations"] == (4 if retry else 2) and e["hold_retry_at"] == (2 if retry else None)
-        assert e["hold_retries_at"] == ([2] if retry else [])
+        assert e["iterations"] == (6 if retry else 2) and e["hold_retry_at"] == (2 if retry else None)
+        assert e["hold_retries_at"] == ([2, 4] if retry else [])
         assert e["initial_distances"] == pytest.approx([SIZES[e["size"]]], abs=1e-4)
         assert e["final_max_distance"] < e["initial_distances"][0]
         assert e["wall_time_s"] > 0 and len(e["image"]["per_view"]["psnr"]) == 2
@@ -382,25 +383,25 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
         monkeypatch.setattr(edit_mod, "EditConfig", lambda: real_config(**kw))
         return [digest(m) for m in both]
 
-    on_cfg = {} if real_config().hold_weight != 0.0 else {"hold_weight": 50.0}  # the defaults, with the hold on
-    on, off = digests(**on_cfg), digests(hold_weight=0.0)
+    # (with the metric off: it reads the hold's points and radius too)
+    on, off = digests(hold_weight=50.0, far_metric=0.0), digests(hold_weight=0.0, far_metric=0.0)
     assert [a == b for a, b in zip(on, off)] == [True, False, True, False]
-    assert off[1] == off[0]  # with the hold off, structure-only reads what Drag3D reads
-    assert digests(hold_weight=0.0, hold_radius=0.2, hold_decay=1.0) == off
-    assert [a == b for a, b in zip(digests(**on_cfg, hold_radius=0.2), on)] == [True, False, True, False]
-    assert (list(both.values()) == on) == (real_config().hold_weight != 0.0)
-    # the far-field metric likewise: the structure module's, and left out of every digest while it is 0 (off, the
-    # default), so adding it kept every earlier entry
-    assert real_config().far_metric == 0.0
-    assert [a == b for a, b in zip(digests(far_metric=0.1), both.values())] == [True, False, True, False]
+    assert off[1] == off[0]  # with the hold and the metric off, structure-only reads what Drag3D reads
+    assert digests(hold_weight=0.0, far_metric=0.0, hold_radius=0.2, hold_decay=1.0) == off
+    assert [a == b for a, b in zip(digests(hold_weight=50.0, far_metric=0.0, hold_radius=0.2), on)] == [
+        True, False, True, False]
+    # the far-field metric likewise: the structure module's, and left out of every digest while it is 0 (off), so
+    # adding it kept every earlier entry; on by default (with its empty-space rows) since the twenty-third session
+    assert real_config().far_metric == 0.1 and real_config().far_metric_empty == 0.1
+    no_metric = digests(far_metric=0.0)
+    assert [a == b for a, b in zip(no_metric, both.values())] == [True, False, True, False]
     # with the hold off but the metric on, the hold's points and radius still count: the metric's far field reads them
-    metric_only = digests(hold_weight=0.0, far_metric=0.1)
-    assert [a == b for a, b in zip(digests(hold_weight=0.0, far_metric=0.1, hold_radius=0.2), metric_only)] == [
+    metric_only = digests(hold_weight=0.0)
+    assert [a == b for a, b in zip(digests(hold_weight=0.0, hold_radius=0.2), metric_only)] == [
         True, False, True, False]
     # its empty-space rows: inert while the metric is off, the structure module's when it is on
-    assert digests(far_metric_empty=0.1) == list(both.values())
-    assert [a == b for a, b in zip(digests(far_metric=0.1, far_metric_empty=0.1), digests(far_metric=0.1))] == [
-        True, False, True, False]
+    assert digests(far_metric=0.0, far_metric_empty=0.3, far_metric_empty_points=10) == no_metric
+    assert [a == b for a, b in zip(digests(far_metric_empty=0.0), both.values())] == [True, False, True, False]
     monkeypatch.setattr(edit_mod, "EditConfig", real_config)
     assert digest("drag3d") == was
 
@@ -850,7 +851,7 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
     import tow3d_warp.edit as edit_mod
     from tow3d_warp.evaluation import runner as R
 
-    metric = {"far_metric": 0.1, "far_metric_empty": 0.1}
+    metric = {"far_metric": 0.2, "far_metric_empty": 0.05}  # (not the defaults)
     assert all(R.edit_config_digest(m) == R.edit_config_digest(m, {}) == R.edit_defaults_digest(m)
                for m in R.METHOD_ORDER)
     # the metric is the structure module's: ToW3D's and structure-only's configuration, not Drag3D's
@@ -905,10 +906,10 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
     assert _config_sentence(store.header) == (
         " EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, with the "
         f"overrides named): drag3d `{R.edit_defaults_digest('drag3d')}` (the defaults), tow3d "
-        f"`{with_metric['tow3d']}` (far_metric=0.1, far_metric_empty=0.1).")
+        f"`{with_metric['tow3d']}` (far_metric=0.2, far_metric_empty=0.05).")
     # ToW3D entries of another configuration are refused, naming both
-    other_tow = folder("other", ("tow3d",), {"far_metric": 0.2})
+    other_tow = folder("other", ("tow3d",), {"far_metric": 0.3})
     with pytest.raises(R.EvalError, match=re.escape(
             f"its tow3d entries were computed with another EditConfig (digest "
-            f"{R.edit_config_digest('tow3d', {'far_metric': 0.2})}) than those in")):
+            f"{R.edit_config_digest('tow3d', {'far_metric': 0.3})}) than those in")):
         R.merge_results(tmp_path / "merged", [other_tow])

@@ -235,17 +235,20 @@ class EditConfig:
             direction of the latent that leaves the far field as it is passes unchanged, one that moves it is
             scaled down by ``e / (lambda + e)``. The steps then use Adam with one second moment for the whole
             tensor (``ScalarAdam``), which keeps that direction (per-coordinate Adam would undo it). Only with
-            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. 0 (the default) turns
-            it off (Adam on the plain gradients, ToW3D as the paper has it); 0.1 is the setting measured (over the
-            whole suite, with the retry ladder: +0.9 / +0.5 dB PSNR over the hold alone on the tune / held-out drags,
-            Chamfer lower, but two thirds more iterations and the Hausdorff distance up), an option for that trade.
+            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. 0.1, with
+            ``far_metric_empty`` 0.1, is the default since the twenty-third session (docs/METHOD.md, "The far-field
+            metric on by default"; over the whole suite on the CPU, against the hold alone: +1.0 / +0.5 dB PSNR on
+            the tune / held-out drags, Chamfer -7 % / -5 %, the Hausdorff distance -3 % / the same, at half as many
+            iterations again and one ground-truth task less). 0 turns it off (Adam on the plain gradients: ToW3D as
+            the paper has it, with the hold alone, the defaults before).
         far_metric_empty, far_metric_empty_points: J's far field also in **empty space near the surface level**
             (twenty-second session): with ``far_metric_empty`` > 0, up to ``far_metric_empty_points`` grid vertices
             (a farthest-point subset) where the first shape's SDF lies in (-``far_metric_empty``, 0), i.e. just
             outside, that are farther than ``EMPTY_GAP`` from its surface and beyond ``hold_radius`` of the drag add
             one row each (their SDF, weighted by the square root of their ramp). The directions that would lift such
             a near-level plateau over the level - new material far from the drag, which the surface lattice does not
-            see - are then damped too. 0 (the default) leaves them out. Only with ``far_metric`` on.
+            see - are then damped too. 0.1 is the default (on with the metric); 0 leaves them out. Only with
+            ``far_metric`` on.
         n_views, view_resolution, view_radius, view_elevation: the semantic renders (orbit cameras).
         encoder: image encoder name for the semantic loss ("efficientnet-lite0" or "clip").
         w_motion, w_geo, w_sem, w_keep: loss weights (w_sdf: see above).
@@ -302,8 +305,8 @@ class EditConfig:
     hold_points: int = 512
     hold_decay: float = 0.5
     hold_retry: bool = True
-    far_metric: float = 0.0
-    far_metric_empty: float = 0.0
+    far_metric: float = 0.1
+    far_metric_empty: float = 0.1
     far_metric_empty_points: int = 2000
     n_views: int = 6
     view_resolution: int = 128

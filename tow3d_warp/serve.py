@@ -1157,12 +1157,12 @@ class EditorServer:
             # 0: off (ToW3D as the paper has it); held edits that do not reach their targets start again without it
             g["hold_weight"] = gui.add_number("Far-field hold", initial_value=float(base.hold_weight), min=0.0,
                                               max=1000.0, step=1.0)
-            # 0: off; on, the first run of a drag with it first takes the far field's Jacobian (about 10 s on a
-            # 2-core CPU)
+            # 0.1 by default, 0: off (the hold alone); on, the first run of a drag with it first takes the far
+            # field's Jacobian (about 10 s on a 2-core CPU, 0.5 s on an H200)
             g["far_metric"] = gui.add_number("Far-field metric", initial_value=float(base.far_metric), min=0.0,
                                              max=100.0, step=0.01)
-            # 0: off; with the metric, its Jacobian also in the empty space just outside the surface level (the
-            # SDF band's width; 0.1 measured)
+            # 0.1 by default, 0: off; with the metric, its Jacobian also in the empty space just outside the surface
+            # level (the SDF band's width)
             g["far_metric_empty"] = gui.add_number("Metric: empty space", initial_value=float(base.far_metric_empty),
                                                    min=0.0, max=1.0, step=0.01)
             g["n_views"] = gui.add_number("Semantic views", initial_value=int(base.n_views), min=1, max=24, step=1)
