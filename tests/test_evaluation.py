@@ -326,11 +326,10 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert f"warp-lang {warp.__version__}, torch {torch.__version__}, numpy {np.__version__}" in report
     over = {"n_structure": 32, "view_resolution": 64}  # _args's --set
     cd = runner_mod.edit_config_digest
-    assert ("EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, with "
-            f"the overrides named): drag3d `{cd('drag3d', over)}` (n_structure=32, view_resolution=64), "
-            f"structure-only `{cd('structure-only', over)}` (n_structure=32, view_resolution=64), semantic-only "
-            f"`{cd('semantic-only', over)}` (n_structure=32, view_resolution=64), tow3d `{cd('tow3d', over)}` "
-            "(n_structure=32, view_resolution=64).") in report
+    runs = "the defaults of its runs with n_structure=32, view_resolution=64"
+    assert ("EditConfig per method (the digest of the configuration its edits ran with): drag3d "
+            f"`{cd('drag3d', over)}` ({runs}), structure-only `{cd('structure-only', over)}` ({runs}), semantic-only "
+            f"`{cd('semantic-only', over)}` ({runs}), tow3d `{cd('tow3d', over)}` ({runs}).") in report
     for heading in ("### Table 1", "### Table 2", "### Table 3", "### Edit success", "### Verdict",
                     "EffNet-perceptual", "FD-EffNet", "Goals of the issue", "| Car |",
                     "### Paired differences, ToW3D − Drag3D (tuning split)", "| reached | all tasks, 1 |"):
@@ -904,9 +903,13 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
     from tow3d_warp.evaluation.report import _config_sentence
 
     assert _config_sentence(store.header) == (
-        " EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, with the "
-        f"overrides named): drag3d `{R.edit_defaults_digest('drag3d')}` (the defaults), tow3d "
-        f"`{with_metric['tow3d']}` (far_metric=0.2, far_metric_empty=0.05).")
+        " EditConfig per method (the digest of the configuration its edits ran with): drag3d "
+        f"`{R.edit_defaults_digest('drag3d')}` (this engine's defaults), tow3d `{with_metric['tow3d']}` (the defaults "
+        "of its runs with far_metric=0.2, far_metric_empty=0.05).")
+    # entries run with overrides that are this engine's defaults say so
+    monkeypatch.setattr(edit_mod, "EditConfig", lambda **kw: real(**{**metric, **kw}))
+    assert _config_sentence(store.header).endswith(f"tow3d `{with_metric['tow3d']}` (this engine's defaults).")
+    monkeypatch.setattr(edit_mod, "EditConfig", real)
     # ToW3D entries of another configuration are refused, naming both
     other_tow = folder("other", ("tow3d",), {"far_metric": 0.3})
     with pytest.raises(R.EvalError, match=re.escape(

@@ -707,7 +707,7 @@ def _x100(v):
 def _config_sentence(header: dict) -> str:
     """The EditConfig of each method of a results header, for the report's settings line: the digest of the
     configuration its edits ran with (``runner.edit_config_digest``) and the overrides it reads."""
-    from .runner import METHOD_ORDER, config_digest_of, overrides_of
+    from .runner import METHOD_ORDER, config_digest_of, edit_defaults_digest, overrides_of
 
     s = header.get("settings") or {}
     rec = s.get("edit_config") if isinstance(s.get("edit_config"), dict) else s.get("edit_defaults")
@@ -719,10 +719,14 @@ def _config_sentence(header: dict) -> str:
     for m in sorted(rec, key=lambda m: METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER)):
         over = overrides_of(header, m)
         d = config_digest_of(header, m)
-        parts.append(f"{m} `{d if d is not None else 'not known'}` ("
-                     + (", ".join(f"{k}={v}" for k, v in over.items()) if over else "the defaults") + ")")
-    return (" EditConfig per method (the digest of the configuration its edits ran with: the engine's defaults, "
-            "with the overrides named): " + ", ".join(parts) + ".")
+        if d is not None and d == edit_defaults_digest(m):
+            how = "this engine's defaults"
+        elif over:
+            how = "the defaults of its runs with " + ", ".join(f"{k}={v}" for k, v in over.items())
+        else:
+            how = "the defaults of its runs"
+        parts.append(f"{m} `{d if d is not None else 'not known'}` ({how})")
+    return " EditConfig per method (the digest of the configuration its edits ran with): " + ", ".join(parts) + "."
 
 
 def _command(run) -> str:
