@@ -348,16 +348,22 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     # so is a resume after a change of the engine's EditConfig defaults (not only of --set overrides)
     digest = runner_mod.edit_defaults_digest
     was = digest("drag3d")
-    real_cd = runner_mod.edit_config_digest
-    monkeypatch.setattr(runner_mod, "edit_config_digest",
-                        lambda m, over=None: "0" * 12 if m == "tow3d" else real_cd(m, over))
+    import tow3d_warp.edit as edit_mod
+
+    ran_with, engine_config = cd("tow3d", over), edit_mod.EditConfig
+    # another default of a field only ToW3D reads
+    import dataclasses
+
+    other = dataclasses.make_dataclass("EditConfig", [("shove_balance", str, dataclasses.field(default="sum"))],
+                                       bases=(engine_config,), frozen=True)
+    monkeypatch.setattr(edit_mod, "EditConfig", other)
+    assert cd("tow3d", over) != ran_with
     assert eval_main(_args(out)) == 2
-    assert (f"its tow3d entries were computed with another EditConfig (digest {cd('tow3d', over)}; this run's, "
-            f"the engine's defaults with its --set overrides, is 000000000000); use another --out"
-            in capsys.readouterr().err)
+    assert (f"its tow3d entries were computed with another EditConfig (digest {ran_with}; this run's, the engine's "
+            f"defaults with its --set overrides, is {cd('tow3d', over)}); use another --out" in capsys.readouterr().err)
     # ... while the report alone, which runs no edit, is still written from it
     assert eval_main(_args(out, "--report-only")) == 0
-    monkeypatch.setattr(runner_mod, "edit_config_digest", real_cd)
+    monkeypatch.setattr(edit_mod, "EditConfig", engine_config)
     # so is a resume with an override that ToW3D reads (its entry ran without it) ...
     assert eval_main(_args(out, "--set", f"far_metric={0.0 if EditConfig().far_metric else 0.1}")) == 2
     assert (f"its tow3d entries were computed with another EditConfig (digest {cd('tow3d', over)}; this run's, "
@@ -860,6 +866,9 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
     assert R.method_overrides("drag3d", {**metric, "lr": lr}) == {"lr": lr}
     assert R.method_overrides("tow3d", {**metric, "lr": lr}) == {**metric, "lr": lr}
     assert R.method_overrides("tow3d", {"lr": EditConfig().lr}) == {}  # an override that is the default
+    # one that switches a module's fields off (inert) is named too: the hold alone
+    assert R.method_overrides("tow3d", {"far_metric": 0.0}) == {"far_metric": 0.0}
+    assert R.method_overrides("drag3d", {"far_metric": 0.0}) == {}
     with_metric = {m: R.edit_config_digest(m, metric) for m in R.METHOD_ORDER}
     # an engine whose defaults are those overrides gives the same digests without them
     real = edit_mod.EditConfig
@@ -893,6 +902,10 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
     assert R.config_digest_of(other, "tow3d") is None
     other["settings"]["config"] = {}  # without overrides, its configuration is its defaults
     assert R.config_digest_of(other, "tow3d") == "0" * 12
+    # an override of a field this engine no longer has: not known (no crash), and named as given
+    gone = json.loads(json.dumps(header))
+    gone["settings"]["config"] = {"no_such_field": 1}
+    assert R.config_digest_of(gone, "tow3d") is None and R.overrides_of(gone, "tow3d") == {"no_such_field": 1}
 
     # Drag3D from the plain run, ToW3D from the tuned one: merged, with each method's configuration recorded
     store, added = R.merge_results(tmp_path / "merged", [plain, tuned])
@@ -910,6 +923,17 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
     monkeypatch.setattr(edit_mod, "EditConfig", lambda **kw: real(**{**metric, **kw}))
     assert _config_sentence(store.header).endswith(f"tow3d `{with_metric['tow3d']}` (this engine's defaults).")
     monkeypatch.setattr(edit_mod, "EditConfig", real)
+    # two folders whose configurations cannot be known are not merged as one
+    def unknown(name, config):
+        d = folder(name, ("tow3d",), config, legacy=True)
+        h = json.loads((d / "results.json").read_text())
+        h["settings"]["edit_defaults"]["tow3d"] = "0" * 12
+        (d / "results.json").write_text(json.dumps(h))
+        return d
+
+    with pytest.raises(R.EvalError, match=r"its tow3d entries were computed with another EditConfig \(not known"):
+        R.merge_results(tmp_path / "unknowns", [unknown("u1", {"lr": 0.5}), unknown("u2", {"lr": 0.01})])
+    assert not (tmp_path / "unknowns" / "results.json").exists()
     # ToW3D entries of another configuration are refused, naming both
     other_tow = folder("other", ("tow3d",), {"far_metric": 0.3})
     with pytest.raises(R.EvalError, match=re.escape(

@@ -178,6 +178,9 @@ def _main(p, args, argv) -> int:
         from .runner import _without_defaults
 
         now, was = _without_defaults(settings.key()), _without_defaults(was)
+        if args.set:
+            print("tow3d eval: note: --set has no effect with --report-only or --merge-from: each method's EditConfig "
+                  "is the one its entries ran with (the report's settings line names it)", file=sys.stderr)
         if was != now:
             diff = [f"{k} {was.get(k)!r} there, {now.get(k)!r} here"
                     for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]

@@ -711,10 +711,12 @@ def _config_sentence(header: dict) -> str:
 
     s = header.get("settings") or {}
     rec = s.get("edit_config") if isinstance(s.get("edit_config"), dict) else s.get("edit_defaults")
-    if not rec:
-        return ""
+    over = s.get("config") or {}
+    given = (" EditConfig overrides " + ", ".join(f"{k}={v}" for k, v in sorted(over.items())) + ".") if over else ""
+    if not rec:  # files from before the digests
+        return given
     if not isinstance(rec, dict):  # files from before the per-method digests: one for all
-        return f" EditConfig defaults digest `{rec}`."
+        return f" EditConfig defaults digest `{rec}`." + given
     parts = []
     for m in sorted(rec, key=lambda m: METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER)):
         over = overrides_of(header, m)

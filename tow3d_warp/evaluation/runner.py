@@ -165,11 +165,13 @@ def edit_defaults_digest(method: str) -> str:
 
 
 def method_overrides(method: str, overrides) -> dict:
-    """The ``overrides`` that change what ``method`` reads (for the report: e.g. a far-field metric override is
-    ToW3D's and structure-only's, not Drag3D's)."""
-    full, base = _read_fields(_with_overrides(overrides), method), _read_fields(_with_overrides(None), method)
+    """The ``overrides`` of fields ``method`` reads (METHOD_ONLY_FIELDS) whose value is not the default, for the
+    report: e.g. a far-field metric override is ToW3D's and structure-only's, not Drag3D's; ``far_metric=0``, which
+    makes the metric's fields inert, is listed too."""
+    full, base = _with_overrides(overrides), _with_overrides(None)
     return {k: v for k, v in sorted((overrides or {}).items())
-            if k in full and (k not in base or full[k] != base[k])}
+            if k in full and k not in ("structure", "semantic", "method")
+            and method in METHOD_ONLY_FIELDS.get(k, (method,)) and full[k] != base[k]}
 
 
 def defaults_digest_of(header: dict, method: str) -> str | None:
@@ -195,7 +197,12 @@ def config_digest_of(header: dict, method: str) -> str | None:
     over = s.get("config") or {}
     if d is None or not over:
         return d
-    return edit_config_digest(method, over) if d == edit_defaults_digest(method) else None
+    if d != edit_defaults_digest(method):
+        return None
+    try:
+        return edit_config_digest(method, over)
+    except (TypeError, ValueError):  # an override of a field this engine no longer has, or no longer accepts
+        return None
 
 
 def overrides_of(header: dict, method: str) -> dict:
@@ -204,7 +211,10 @@ def overrides_of(header: dict, method: str) -> dict:
     rec = s.get("edit_overrides")
     if isinstance(rec, dict) and method in rec:
         return dict(rec[method])
-    return method_overrides(method, s.get("config"))
+    try:
+        return method_overrides(method, s.get("config"))
+    except (TypeError, ValueError):  # fields this engine no longer has: all of them, as given
+        return dict(sorted((s.get("config") or {}).items()))
 
 
 def _without_defaults(settings) -> dict:
@@ -769,9 +779,9 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     """Merge the entries of other result folders (runs split over processes or machines, e.g. one per method)
     into ``out`` (created from the first source when it has no results.json); with ``methods``, only the
     entries of those methods are taken from the sources. Every source must have been run on the same suite
-    (digest) with the same result-changing settings and models as ``out``, and the entries of one method must
-    all come from the same EditConfig defaults (digest per method; entries of different methods may differ where
-    a default only one of them reads changed); an entry present in
+    (digest) with the same result-changing settings (those of ``_without_defaults``) and models as ``out``, and the
+    entries of one method must all come from the same EditConfig: the defaults with the overrides the method reads
+    (``config_digest_of``, per method; two configurations that cannot be known are refused too); an entry present in
     two places with different contents is refused, and nothing is written when a check fails. For each entry
     added, the runs it came from are appended (indices remapped) and its files (``<task>__<method>.*`` under
     latents/, previews/, renders/ and cache/emb/) are copied over whatever ``out`` holds under that name (leftovers
@@ -818,7 +828,7 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
             if m not in digests:
                 digests[m] = (d, src.path)
                 recorded[m] = (defaults_digest_of(b, m), overrides_of(b, m))
-            elif digests[m][0] != d:
+            elif digests[m][0] != d or d is None:  # two configurations not known are not known to be one
                 raise EvalError(f"{src.path}: its {m} entries were computed with another EditConfig "
                                 f"({_defaults_note(d)}) than those in {digests[m][1]} "
                                 f"({_defaults_note(digests[m][0])})")
