@@ -77,8 +77,8 @@ def main(argv=None) -> int:
               f"{max(float((x - hs[0]).abs().max()) for x in hs):.5f}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": args.device, "overrides": {k: list(v) if isinstance(v, tuple) else v
-                                                             for k, v in overrides.items()}, "command": " ".join(sys.argv),
+            over = {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}
+            json.dump({"device": args.device, "overrides": over, "command": " ".join(sys.argv),
                        "eager": groups[False], "graphed": groups[True]}, f, indent=1)
     return 0
 

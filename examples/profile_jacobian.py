@@ -131,7 +131,8 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": str(dev), "card": card, "torch": torch.__version__, "warp": wp.config.version,
-                       "shape": list(ref[1].shape), "memory_fraction": args.memory_fraction, "command": " ".join(sys.argv), "batches": res}, f, indent=1)
+                       "shape": list(ref[1].shape), "memory_fraction": args.memory_fraction,
+                       "command": " ".join(sys.argv), "batches": res}, f, indent=1)
     return 0
 
 

@@ -175,9 +175,9 @@ def _main(p, args, argv) -> int:
             raise _UsageError(str(exc)) from None
         # the EditConfig (the engine's defaults, --set) is per method, and the report runs no edit: merging checks
         # it per folder and method
-        from .runner import _without_defaults
+        from .runner import shared_settings
 
-        now, was = _without_defaults(settings.key()), _without_defaults(was)
+        now, was = shared_settings(settings.key()), shared_settings(was)
         if args.set:
             print("tow3d eval: note: --set has no effect with --report-only or --merge-from: each method's EditConfig "
                   "is the one its entries ran with (the report's settings line names it)", file=sys.stderr)

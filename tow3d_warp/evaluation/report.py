@@ -704,6 +704,11 @@ def _x100(v):
     return None if v is None else 100 * v
 
 
+def _assignments(overrides: dict) -> str:
+    """``{"a": 1, "b": 2}`` -> ``"a=1, b=2"`` (sorted by key)."""
+    return ", ".join(f"{k}={v}" for k, v in sorted(overrides.items()))
+
+
 def _config_sentence(header: dict) -> str:
     """The EditConfig of each method of a results header, for the report's settings line: the digest of the
     configuration its edits ran with (``runner.edit_config_digest``) and the overrides it reads."""
@@ -711,8 +716,8 @@ def _config_sentence(header: dict) -> str:
 
     s = header.get("settings") or {}
     rec = s.get("edit_config") if isinstance(s.get("edit_config"), dict) else s.get("edit_defaults")
-    over = s.get("config") or {}
-    given = (" EditConfig overrides " + ", ".join(f"{k}={v}" for k, v in sorted(over.items())) + ".") if over else ""
+    config = s.get("config") or {}
+    given = f" EditConfig overrides {_assignments(config)}." if config else ""
     if not rec:  # files from before the digests
         return given
     if not isinstance(rec, dict):  # files from before the per-method digests: one for all
@@ -724,7 +729,7 @@ def _config_sentence(header: dict) -> str:
         if d is not None and d == edit_defaults_digest(m):
             how = "this engine's defaults"
         elif over:
-            how = "the defaults of its runs with " + ", ".join(f"{k}={v}" for k, v in over.items())
+            how = f"the defaults of its runs with {_assignments(over)}"
         else:
             how = "the defaults of its runs"
         parts.append(f"{m} `{d if d is not None else 'not known'}` ({how})")

@@ -149,7 +149,7 @@ def _with_overrides(overrides) -> dict:
     from ..edit import EditConfig
 
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in (overrides or {}).items()}
-    return EditConfig().replace(**kw).to_dict() if kw else EditConfig().to_dict()
+    return EditConfig().replace(**kw).to_dict()
 
 
 def edit_config_digest(method: str, overrides=None) -> str:
@@ -217,7 +217,7 @@ def overrides_of(header: dict, method: str) -> dict:
         return dict(sorted((s.get("config") or {}).items()))
 
 
-def _without_defaults(settings) -> dict:
+def shared_settings(settings) -> dict:
     """The settings every entry of a folder shares: those without the per-method EditConfig (its digests and its
     overrides, compared per method)."""
     return {k: v for k, v in (settings or {}).items()
@@ -345,7 +345,7 @@ class ResultsStore:
                 raise EvalError(f"{path}: its {m} entries were computed with another EditConfig ("
                                 f"{_defaults_note(was)}; this run's, the engine's defaults with its --set overrides, "
                                 f"is {now}); use another --out")
-        a, b = _without_defaults(old.get("settings")), _without_defaults(new["settings"])
+        a, b = shared_settings(old.get("settings")), shared_settings(new["settings"])
         if a != b:
             diff = [f"{k} {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(set(a) | set(b))
                     if a.get(k) != b.get(k)]
@@ -779,7 +779,7 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     """Merge the entries of other result folders (runs split over processes or machines, e.g. one per method)
     into ``out`` (created from the first source when it has no results.json); with ``methods``, only the
     entries of those methods are taken from the sources. Every source must have been run on the same suite
-    (digest) with the same result-changing settings (those of ``_without_defaults``) and models as ``out``, and the
+    (digest) with the same result-changing settings (those of ``shared_settings``) and models as ``out``, and the
     entries of one method must all come from the same EditConfig: the defaults with the overrides the method reads
     (``config_digest_of``, per method; two configurations that cannot be known are refused too); an entry present in
     two places with different contents is refused, and nothing is written when a check fails. For each entry
@@ -817,7 +817,7 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
             raise EvalError(f"{src.path}: was run on another suite (digest "
                             f"{str((b.get('suite') or {}).get('digest'))[:12]}) than {target_path} "
                             f"({str((a.get('suite') or {}).get('digest'))[:12]})")
-        sa, sb = _without_defaults(a.get("settings")), _without_defaults(b.get("settings"))
+        sa, sb = shared_settings(a.get("settings")), shared_settings(b.get("settings"))
         if sa != sb:
             diff = [k for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)]
             raise EvalError(f"{src.path}: was run with other settings than {target_path} (differ: "
