@@ -697,6 +697,51 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
     assert not torch.equal(states[2].handles, held_states[2].handles)
 
 
+def test_retry_continue_goes_on_from_where_the_attempt_stopped(chair):
+    """With retry_continue, an attempt with the far-field terms that hits max_iters first goes on from its own last
+    state without them, for retry_continue iterations: exactly a second run() of the same drag without them (which
+    starts where the first run stopped), its first state marked ``continued``; only then the ladder starts again
+    from the first shape, exactly as without the continuation. Off by default, and outside every digest then."""
+    from tow3d_warp.evaluation.runner import edit_config_digest
+
+    cfg = config_for_method("structure-only", max_iters=2, **{**FAST, "hold_points": 96, "w_sem": 0.0,
+                                                                 "hold_weight": 200.0, "hold_decay": 1.0})
+    free = cfg.replace(hold_weight=0.0, far_metric=0.0)
+    assert EditConfig().retry_continue == 0
+    assert edit_config_digest("tow3d", {"retry_continue": 0}) == edit_config_digest("tow3d")
+    assert edit_config_digest("tow3d", {"retry_continue": 3}) != edit_config_digest("tow3d")
+    assert edit_config_digest("drag3d", {"retry_continue": 3}) == edit_config_digest("drag3d")
+    with pytest.raises(EditError, match=r"^EditConfig.retry_continue must be a non-negative integer, got 1.5$"):
+        cfg.replace(retry_continue=1.5)
+
+    def session():
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        return s
+
+    s = session()
+    states = _run(s, cfg.replace(retry_continue=3))
+    # the reference: the held attempt alone, then a second run() without the hold for 3 iterations
+    ref = session()
+    held = _run(ref, cfg.replace(hold_retry=False))
+    went_on = _run(ref, free.replace(max_iters=3))
+    restart = session()
+    plain = _run(restart, cfg)  # the ladder without the continuation
+    assert [st.iteration for st in states] == list(range(3 + 3 + 2))
+    assert [st.continued for st in states] == [False] * 3 + [True, False, False] + [False] * 2
+    assert [st.restarted for st in states] == [False] * 6 + [True, False]
+    for a, b in zip(states[:3], held):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    for a, b in zip(states[3:6], went_on[1:]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    assert states[5].max_distance > cfg.stop_distance  # (it did not reach: so the ladder's restart follows)
+    for a, b in zip(states[6:], plain[3:]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    assert torch.equal(s.ws[0], restart.ws[0])
+    assert states[-1].stop_reason == plain[-1].stop_reason == "max_iters"
+
+
 def test_hold_retry_restarts_the_run_not_the_drag(chair):
     """A second run of the same drag that the hold keeps short starts again from where that run started, not
     from the drag's first shape: its retry is exactly a second run without the hold."""

@@ -227,6 +227,10 @@ class EditConfig:
             either (``retry_configs``; three times ``max_iters`` at most). They block or slow edits whose intended
             change is global (taller, longer legs), and these finish without them. The first state of each retry
             has ``restarted`` set. False: the run stops at ``max_iters``.
+        retry_continue: with ``hold_retry``, an attempt with the far-field terms that hits ``max_iters`` first goes
+            on from where it stopped, without them, for up to this many iterations (twenty-fourth session; the
+            first state of that continuation has ``continued`` set); only if that too falls short does the retry
+            ladder start again from the first shape. 0 (the default): no continuation.
         far_metric: the structure module's **far-field metric** (twentieth session; beyond the paper;
             docs/METHOD.md has the measurement). At the start of a drag, J, the Jacobian of the far-field SDF (the
             hold's lattice, each point weighted by the square root of its ramp) with respect to the optimised rows
@@ -305,6 +309,7 @@ class EditConfig:
     hold_points: int = 512
     hold_decay: float = 0.5
     hold_retry: bool = True
+    retry_continue: int = 0
     far_metric: float = 0.1
     far_metric_empty: float = 0.1
     far_metric_empty_points: int = 2000
@@ -344,7 +349,7 @@ class EditConfig:
                      "w_sdf", "step_min", "hold_weight", "far_metric", "far_metric_empty"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
-                     "mesh_band", "track_project", "track_patch_radius"):
+                     "mesh_band", "track_project", "track_patch_radius", "retry_continue"):
             pos(name, integer=True, allow_zero=True)
         for name in ("n_structure", "k_neighbors", "n_views", "view_resolution", "mesh_refresh", "boost_window",
                      "boost_horizon", "hold_points", "far_metric_empty_points"):
@@ -512,7 +517,8 @@ class IterationState:
     ``run()`` call yields, the shape it starts from);
     restarted: True for the first state after a retry of the far-field hold or metric (``EditConfig.hold_retry``,
     ``retry_configs``): the run started again, with less of them, from the shape it started from, and this is its
-    first step.
+    first step; continued: True for the first state of the continuation of ``EditConfig.retry_continue`` (the
+    attempt went on from where it stopped, without the far-field terms).
     """
 
     iteration: int
@@ -526,6 +532,7 @@ class IterationState:
     stop_reason: str | None = None
     lr: float | None = None
     restarted: bool = False
+    continued: bool = False
 
     @property
     def max_distance(self) -> float:
@@ -821,26 +828,31 @@ class EditSession:
         that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the hold alone, then neither;
         or neither), from the shape this run started from."""
         config = self._metric_config(drag, config)
-        attempts = [config] + retry_configs(config)
+        attempts = [(c, True) for c in [config] + retry_configs(config)]
+        if len(attempts) > 1 and config.retry_continue > 0:  # go on from where the first attempt stopped first
+            attempts.insert(1, (config.replace(hold_weight=0.0, far_metric=0.0, max_iters=config.retry_continue),
+                                False))
         if len(attempts) > 1:
             self._prepare(drag, config, encoder)  # (the attempt's first step; here so that the structure points exist)
         start_state = self._run_start(drag) if len(attempts) > 1 else None
         state = None
-        for n, cfg in enumerate(attempts):
+        for n, (cfg, restore) in enumerate(attempts):
             if n > 0:
                 # the drag did not reach its targets: the hold (or the metric) kept a far field that it needs to
-                # move. Start this run again with less of them (in the end ToW3D as the paper has it).
+                # move. Go on without them, or start this run again with less of them (in the end ToW3D as the
+                # paper has it).
                 yield dataclasses.replace(state, stop_reason=None)
                 if self._stop:  # asked to stop while the caller had the last attempt's last state: end on it
                     yield dataclasses.replace(state, stop_reason="stopped")
                     return
-                self._run_restore(drag, start_state)
+                if restore:
+                    self._run_restore(drag, start_state)
             last_attempt = n == len(attempts) - 1
             for k, st in enumerate(self._attempt(cfg, drag, start, stop, encoder, t0, meshes)):
                 if n > 0 and k == 0 and st.stop_reason is None:
                     continue  # the run's first shape again, shown by the next state's step from it
                 if n > 0 and k == 1:
-                    st = dataclasses.replace(st, restarted=True)
+                    st = dataclasses.replace(st, **{"restarted" if restore else "continued": True})
                 if not last_attempt and st.stop_reason == "max_iters" and not self._stop:
                     state = st
                     break

@@ -129,11 +129,13 @@ METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",),
                       **{k: ("tow3d", "structure-only")
                          for k in ("far_metric", "far_metric_empty", "far_metric_empty_points")},
                       **{f"hold_{k}": ("tow3d", "structure-only")
-                         for k in ("weight", "radius", "points", "decay", "retry")}}
+                         for k in ("weight", "radius", "points", "decay", "retry")},
+                      "retry_continue": ("tow3d", "structure-only")}
 # Fields that do nothing while every switch that reads them has its off value, left out of every digest then (so
 # adding an option that is off by default does not invalidate earlier entries): prefix -> ((switch, off value), ...).
 # The far-field metric reads the hold's points, radius and retry too.
-INERT_UNLESS = {"hold_": (("hold_weight", 0.0), ("far_metric", 0.0)), "far_metric": (("far_metric", 0.0),)}
+INERT_UNLESS = {"hold_": (("hold_weight", 0.0), ("far_metric", 0.0)), "far_metric": (("far_metric", 0.0),),
+                "retry_continue": (("retry_continue", 0),)}
 
 
 def _read_fields(full: dict, method: str) -> dict:
@@ -555,11 +557,14 @@ class _Runner:
             snap = session.set_drag(task.handles, task.targets, snap_tolerance=cfg.snap_tolerance)
             entry["snap_distances"] = snap.distances.tolist()
             retried = []  # the iterations after which each of the hold's retries started again (EditConfig.hold_retry)
+            continued = []  # ... after which the attempt went on without the far-field terms (retry_continue)
             for state in session.run(cfg, meshes=False):  # only the last state's mesh is measured
                 first = state if first is None else first
                 last = state
                 if state.restarted:
                     retried.append(state.iteration - 1)
+                if state.continued:
+                    continued.append(state.iteration - 1)
                 if bar is not None:
                     limit = cfg.max_iters * (1 + len(retried))  # each of the hold's retries: as many more
                     bar.set_postfix_str(f"it {state.iteration}/{limit} dist {state.max_distance:.4f}",
@@ -583,7 +588,8 @@ class _Runner:
                      initial_distances=first.distances.tolist(), final_distances=last.distances.tolist(),
                      final_max_distance=last.max_distance, wall_time_s=wall,
                      time_per_iteration_s=wall / max(1, last.iteration), final_losses=dict(last.losses),
-                     final_lr=last.lr, hold_retry_at=retried[0] if retried else None, hold_retries_at=retried)
+                     final_lr=last.lr, hold_retry_at=retried[0] if retried else None, hold_retries_at=retried,
+                     continued_at=continued[0] if continued else None)
         if mesh.faces.shape[0]:
             _, d_surf, _ = closest_points_on_mesh(last.targets, mesh.verts, mesh.faces)
             entry["target_surface_distances"] = d_surf.tolist()
