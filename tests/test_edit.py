@@ -9,8 +9,8 @@ import torch
 import trimesh
 
 from tow3d_warp.edit import (EditConfig, EditError, EditSession, KeepRegion, ScalarAdam, balanced_gradient,
-                             boosted_lr, config_for_method, pace_short, retry_configs, retry_message,
-                             retry_plan)
+                             boosted_lr, config_for_method, continue_message, pace_short, retry_configs,
+                             retry_message, retry_plan)
 from tow3d_warp.geometry import closest_points_on_mesh, farthest_point_sampling, lattice_offsets, nearest_vertices
 from tow3d_warp.models import load_default
 
@@ -740,6 +740,12 @@ def test_retry_continue_goes_on_from_where_the_attempt_stopped(chair):
         assert torch.equal(a.handles, b.handles) and a.losses == b.losses
     assert torch.equal(s.ws[0], restart.ws[0])
     assert states[-1].stop_reason == plain[-1].stop_reason == "max_iters"
+    assert continue_message(cfg.replace(retry_continue=3)) == (
+        "the far-field hold kept the drag from its targets in 2 iterations: going on from here without it for up to "
+        "3 iterations")
+    assert continue_message(cfg.replace(far_metric=0.1, retry_continue=3)).startswith(
+        "the far-field hold and metric kept the drag from its targets in 2 iterations: going on from here without "
+        "them")
 
 
 def test_hold_retry_restarts_the_run_not_the_drag(chair):

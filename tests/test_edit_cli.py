@@ -86,6 +86,16 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
             "shape without it (hold_retry)") in text
     assert f"{out}: 5 frames (4 iterations" in text and "stopped at --max-iters 2 (twice: hold_retry)" in text
+    # going on from where it stopped first (retry_continue): one more attempt, of 1 iteration, before the retry
+    rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png",
+                    "--set", "n_structure=32", "--set", "far_metric=0", "--set", "retry_continue=1"))
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert read_timeline(out).frames == list(range(6))
+    assert ("the far-field hold kept the drag from its targets in 2 iterations: going on from here without it for "
+            "up to 1 iterations (retry_continue)") in text
+    assert text.count("(hold_retry)") == 1
+    assert ("stopped at --max-iters 2 (twice: hold_retry) and 1 more going on (retry_continue)") in text
     # --no-hold: the hold and the metric off, so no retry
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png", "--no-hold",
                     "--set", "n_structure=32", "--set", "far_metric=0.1"))

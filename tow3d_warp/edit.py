@@ -1688,6 +1688,15 @@ def retry_message(config: EditConfig, n: int, where: str = "the first shape") ->
             f"again from {where} without {without}")
 
 
+def continue_message(config: EditConfig) -> str:
+    """The message for the continuation of ``EditConfig.retry_continue``, e.g. "the far-field hold and metric kept
+    the drag from its targets in 200 iterations: going on from here without them for up to 60 iterations"."""
+    terms = config.far_field_terms
+    them = "them" if " and " in terms else "it"
+    return (f"the {terms} kept the drag from its targets in {config.max_iters} iterations: going on from here "
+            f"without {them} for up to {config.retry_continue} iterations")
+
+
 def balanced_gradient(terms, param: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
     """The shove step's gradient with ``EditConfig.shove_balance`` = "norm": for weighted terms ``[(w_i, L_i)]``,
     ``sum_i w_i s g_i / |g_i|`` with ``g_i`` = dL_i/dparam and ``s`` the mean of the |g_i|, plus the gradient of

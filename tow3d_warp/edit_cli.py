@@ -231,7 +231,7 @@ def edit_main(argv) -> int:
     except ModelFileError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    from .edit import EditSession, retry_message
+    from .edit import EditSession, continue_message, retry_message
 
     encoder = None
     if config.semantic:
@@ -271,6 +271,7 @@ def edit_main(argv) -> int:
     jacobian = session.metric_takes_jacobian(config)
     first = last = None
     n_retry = 0
+    continued = False
     t0 = time.perf_counter()
     status = EXIT_OK
     try:
@@ -279,11 +280,13 @@ def edit_main(argv) -> int:
                 _write_state(writer, k, state)
                 first = state if first is None else first
                 last = state
-                if state.restarted:
-                    n_retry += 1
-                    msg = f"{retry_message(config, n_retry)} (hold_retry)"
+                if state.restarted or state.continued:
+                    n_retry += state.restarted
+                    continued = continued or state.continued
+                    msg = (f"{continue_message(config)} (retry_continue)" if state.continued
+                           else f"{retry_message(config, n_retry)} (hold_retry)")
                     if bar is not None:
-                        bar.total += config.max_iters
+                        bar.total += config.retry_continue if state.continued else config.max_iters
                         bar.write(msg)
                     else:
                         print(msg)
@@ -338,7 +341,8 @@ def edit_main(argv) -> int:
         print(f"{prog}: interrupted; the stage holds the {n_it + 1} finished frames", file=sys.stderr)
     elif not reached:
         times = "twice" if n_retry == 1 else f"{n_retry + 1} times"
-        limit = f"--max-iters {config.max_iters}" + (f" ({times}: hold_retry)" if n_retry else "")
+        limit = (f"--max-iters {config.max_iters}" + (f" ({times}: hold_retry)" if n_retry else "")
+                 + (f" and {config.retry_continue} more going on (retry_continue)" if continued else ""))
         print(f"  stopped at {limit} before the stop distance {config.stop_distance:g} "
               f"(largest distance {last.max_distance:.4f})")
     else:

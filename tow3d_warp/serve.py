@@ -679,7 +679,7 @@ class EditorServer:
     # ---- run
 
     def _job_run(self, config, client) -> None:
-        from .edit import EditError, retry_message, retry_plan
+        from .edit import EditError, continue_message, retry_message, retry_plan
 
         session = self._session
         with self._lock:
@@ -723,6 +723,8 @@ class EditorServer:
                 if state.restarted:
                     n_retry += 1
                     self._message(retry_message(config, n_retry, where="where this run started"))
+                if state.continued:
+                    self._message(continue_message(config))
                 self._record(state, first_it, time.perf_counter() - t_first)
         except EditError as exc:
             self._message(str(exc), "error", client)

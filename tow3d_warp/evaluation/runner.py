@@ -566,7 +566,8 @@ class _Runner:
                 if state.continued:
                     continued.append(state.iteration - 1)
                 if bar is not None:
-                    limit = cfg.max_iters * (1 + len(retried))  # each of the hold's retries: as many more
+                    # each of the hold's retries: as many more; a continuation: retry_continue more
+                    limit = cfg.max_iters * (1 + len(retried)) + cfg.retry_continue * len(continued)
                     bar.set_postfix_str(f"it {state.iteration}/{limit} dist {state.max_distance:.4f}",
                                         refresh=False)
                     bar.refresh()
