@@ -22,11 +22,12 @@ Per entry, beside results.json:
 An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
 within ``stop_distance``, the engine's stop rule), hold_retry_at (the iteration after which the far-field hold's
 first retry started the drag again from its first shape, ``edit.retry_configs``, or None) and hold_retries_at (those
-of every retry: the metric's ladder can have two), initial/final handle-target
-distances, the distance from each target to the edited surface (independent of the tracker), wall time of the edit
-(the engine's loop, model and encoder loading excluded) and of the metrics, the image metrics (per view and mean),
-the mesh metrics against the original mesh, statistics of the edited mesh, and for ground-truth tasks the
-Chamfer-L1 to the intended and original shapes (fitted and true procedural).
+of every retry: the metric's ladder can have two), continued_at (the iteration after which the attempt went on
+without the far-field terms, ``EditConfig.retry_continue``, or None), initial/final handle-target distances, the
+distance from each target to the edited surface (independent of the tracker), wall time of the edit (the engine's
+loop, model and encoder loading excluded) and of the metrics, the image metrics (per view and mean), the mesh
+metrics against the original mesh, statistics of the edited mesh, and for ground-truth tasks the Chamfer-L1 to the
+intended and original shapes (fitted and true procedural).
 """
 
 from __future__ import annotations
