@@ -581,7 +581,7 @@ def test_far_metric_keeps_the_far_field(chair):
         cfg = {**FAST, "hold_points": 48, "w_sem": 0.0, "hold_weight": 0.0, "hold_retry": False, **kw}
         return s, _run(s, config_for_method(method, max_iters=16, **cfg))
 
-    assert EditConfig().far_metric == 0.1  # (on by default since the twenty-third session)
+    assert EditConfig().far_metric == 0.3  # (on by default since the twenty-third session, at 0.3 since the 26th)
     d3, _ = run("drag3d")
     assert "metric_key" not in d3._drag.setup
     metric, m_states = run("structure-only", far_metric=0.1, far_metric_empty=0.0)

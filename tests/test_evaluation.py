@@ -396,8 +396,9 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     assert [a == b for a, b in zip(digests(hold_weight=50.0, far_metric=0.0, hold_radius=0.2), on)] == [
         True, False, True, False]
     # the far-field metric likewise: the structure module's, and left out of every digest while it is 0 (off), so
-    # adding it kept every earlier entry; on by default (with its empty-space rows) since the twenty-third session
-    assert real_config().far_metric == 0.1 and real_config().far_metric_empty == 0.1
+    # adding it kept every earlier entry; on by default (with its empty-space rows) since the twenty-third session,
+    # at 0.3 since the twenty-sixth
+    assert real_config().far_metric == 0.3 and real_config().far_metric_empty == 0.1
     no_metric = digests(far_metric=0.0)
     assert [a == b for a, b in zip(no_metric, both.values())] == [True, False, True, False]
     # with the hold off but the metric on, the hold's points and radius still count: the metric's far field reads them
@@ -935,8 +936,8 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
         R.merge_results(tmp_path / "unknowns", [unknown("u1", {"lr": 0.5}), unknown("u2", {"lr": 0.01})])
     assert not (tmp_path / "unknowns" / "results.json").exists()
     # ToW3D entries of another configuration are refused, naming both
-    other_tow = folder("other", ("tow3d",), {"far_metric": 0.3})
+    other_tow = folder("other", ("tow3d",), {"far_metric": 0.5})
     with pytest.raises(R.EvalError, match=re.escape(
             f"its tow3d entries were computed with another EditConfig (digest "
-            f"{R.edit_config_digest('tow3d', {'far_metric': 0.3})}) than those in")):
+            f"{R.edit_config_digest('tow3d', {'far_metric': 0.5})}) than those in")):
         R.merge_results(tmp_path / "merged", [other_tow])

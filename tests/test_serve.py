@@ -418,7 +418,7 @@ def test_config_from_settings(fake):
     assert cfg.keep.kind == "sphere" and cfg.hold_weight == EditConfig().hold_weight > 0  # the hold on by default
     fake.set_config(hold_weight=0.0)  # the page's "Far-field hold" field, 0: off
     assert fake.current_config().hold_weight == 0.0
-    assert cfg.far_metric == EditConfig().far_metric == 0.1  # the far-field metric, on by default
+    assert cfg.far_metric == EditConfig().far_metric == 0.3  # the far-field metric, on by default
     fake.set_config(far_metric=0.0)  # the page's "Far-field metric" field, 0: off
     assert fake.current_config().far_metric == 0.0
     fake.set_config(far_metric=0.2, far_metric_empty=0.05)  # and its "Metric: empty space" field

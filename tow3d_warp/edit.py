@@ -239,12 +239,14 @@ class EditConfig:
             direction of the latent that leaves the far field as it is passes unchanged, one that moves it is
             scaled down by ``e / (lambda + e)``. The steps then use Adam with one second moment for the whole
             tensor (``ScalarAdam``), which keeps that direction (per-coordinate Adam would undo it). Only with
-            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. 0.1, with
-            ``far_metric_empty`` 0.1, is the default since the twenty-third session (docs/METHOD.md, "The far-field
-            metric on by default"; over the whole suite on the CPU, against the hold alone: +1.0 / +0.5 dB PSNR on
-            the tune / held-out drags, Chamfer -7 % / -5 %, the Hausdorff distance -3 % / the same, at half as many
-            iterations again and one ground-truth task less). 0 turns it off (Adam on the plain gradients: ToW3D as
-            the paper has it, with the hold alone, the defaults before).
+            ``structure`` on and at least one hold point beyond ``hold_radius`` of the drag. On by default since the
+            twenty-third session, with ``far_metric_empty`` 0.1 (docs/METHOD.md, "The far-field metric on by
+            default": 0.1 then; over the whole suite on the CPU, against the hold alone: +1.0 / +0.5 dB PSNR on the
+            tune / held-out drags, Chamfer -7 % / -5 %, the Hausdorff distance -3 % / the same, at half as many
+            iterations again and one ground-truth task less); 0.3, a weaker damping, since the twenty-sixth
+            (docs/METHOD.md, "A weaker far-field metric by default": against 0.1, PSNR +0.07 / +0.14 dB, Hausdorff
+            -2 % / -1 %, Chamfer -3 % / -1 %, 8 % / 16 % fewer iterations, the same tasks finished). 0 turns it off
+            (Adam on the plain gradients: ToW3D as the paper has it, with the hold alone, the defaults before).
         far_metric_empty, far_metric_empty_points: J's far field also in **empty space near the surface level**
             (twenty-second session): with ``far_metric_empty`` > 0, up to ``far_metric_empty_points`` grid vertices
             (a farthest-point subset) where the first shape's SDF lies in (-``far_metric_empty``, 0), i.e. just
@@ -310,7 +312,7 @@ class EditConfig:
     hold_decay: float = 0.5
     hold_retry: bool = True
     retry_continue: int = 0
-    far_metric: float = 0.1
+    far_metric: float = 0.3
     far_metric_empty: float = 0.1
     far_metric_empty_points: int = 2000
     n_views: int = 6

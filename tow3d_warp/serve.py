@@ -1159,7 +1159,7 @@ class EditorServer:
             # 0: off (ToW3D as the paper has it); held edits that do not reach their targets start again without it
             g["hold_weight"] = gui.add_number("Far-field hold", initial_value=float(base.hold_weight), min=0.0,
                                               max=1000.0, step=1.0)
-            # 0.1 by default, 0: off (the hold alone); on, the first run of a drag with it first takes the far
+            # 0.3 by default, 0: off (the hold alone); on, the first run of a drag with it first takes the far
             # field's Jacobian (about 10 s on a 2-core CPU, 0.5 s on an H200)
             g["far_metric"] = gui.add_number("Far-field metric", initial_value=float(base.far_metric), min=0.0,
                                              max=100.0, step=0.01)
