@@ -655,26 +655,40 @@ def test_hold_retry_starts_again_without_the_hold(chair):
 
 
 def test_hold_retry_ladder_with_the_far_field_metric(chair):
-    """A run with the far-field metric and the hold that hits max_iters starts again with the hold alone, and if
-    that hits max_iters too, with neither: each retry is exactly a run with its settings (retry_configs), and the
-    messages name what each one drops."""
+    """A run with the far-field metric and the hold that hits max_iters starts again with the metric weakened to
+    retry_metric, then with the hold alone, and if that hits max_iters too, with neither: each retry is exactly a
+    run with its settings (retry_configs), and the messages name what each one changes."""
     cfg = config_for_method("structure-only", max_iters=2, **{**FAST, **METRIC, "hold_weight": 200.0,
                                                                  "hold_decay": 1.0})
-    hold_only, free_cfg = cfg.replace(far_metric=0.0), cfg.replace(hold_weight=0.0, far_metric=0.0)
-    assert retry_configs(cfg) == [hold_only, free_cfg] and retry_configs(hold_only) == [free_cfg]
-    assert retry_configs(cfg.replace(hold_weight=0.0)) == [free_cfg] and retry_configs(free_cfg) == []
+    assert cfg.retry_metric == EditConfig().retry_metric == 1.0
+    weak, hold_only = cfg.replace(far_metric=1.0), cfg.replace(far_metric=0.0)
+    free_cfg = cfg.replace(hold_weight=0.0, far_metric=0.0)
+    assert retry_configs(cfg) == [weak, hold_only, free_cfg] and retry_configs(hold_only) == [free_cfg]
+    # the rung is skipped where retry_metric does not weaken the metric: the ladder before it
+    assert retry_configs(cfg.replace(retry_metric=0.0)) == [hold_only.replace(retry_metric=0.0),
+                                                            free_cfg.replace(retry_metric=0.0)]
+    assert retry_configs(weak) == [hold_only.replace(far_metric=0.0), free_cfg]
+    assert retry_configs(cfg.replace(hold_weight=0.0)) == [weak.replace(hold_weight=0.0), free_cfg]
+    assert retry_configs(free_cfg) == []
+    with pytest.raises(EditError, match=r"^EditConfig.retry_metric must be a non-negative number, got -1.0$"):
+        cfg.replace(retry_metric=-1.0)
     assert retry_message(cfg, 1) == ("the far-field hold and metric kept the drag from its targets in 2 iterations: "
+                                     "starting again from the first shape with the far-field metric weakened (0.1 "
+                                     "to 1)")
+    assert retry_message(cfg, 2) == ("the far-field hold and metric kept the drag from its targets in 2 iterations: "
                                      "starting again from the first shape without the far-field metric (the hold "
                                      "alone)")
-    assert retry_message(cfg, 2) == ("the far-field hold kept the drag from its targets in 2 iterations: starting "
+    assert retry_message(cfg, 3) == ("the far-field hold kept the drag from its targets in 2 iterations: starting "
                                      "again from the first shape without it")
-    assert retry_message(cfg.replace(hold_weight=0.0), 1, where="here") == (
+    assert retry_message(cfg.replace(hold_weight=0.0, retry_metric=0.0), 1, where="here") == (
         "the far-field metric kept the drag from its targets in 2 iterations: starting again from here without it")
     with pytest.raises(ValueError, match=r"^a run with this config retries 1 time\(s\), not 2$"):
         retry_message(hold_only, 2)
-    assert [retry_plan(c) for c in (cfg, hold_only, cfg.replace(hold_weight=0.0), free_cfg)] == [
+    assert [retry_plan(c) for c in (cfg, cfg.replace(retry_metric=0.0), hold_only, cfg.replace(hold_weight=0.0),
+                                    cfg.replace(hold_weight=0.0, retry_metric=0.0), free_cfg)] == [
+        "with the far-field metric weakened, then without it, then without either",
         "without the far-field metric, then without either", "without the far-field hold",
-        "without the far-field metric", ""]
+        "with the far-field metric weakened, then without it", "without the far-field metric", ""]
 
     def run(config):
         s = EditSession(chair, seed=3)
@@ -684,17 +698,62 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
 
     both, states = run(cfg)
     assert both._drag.setup["metric_filter"][1] is not None
+    weakened, weak_states = run(weak.replace(hold_retry=False))
     held, held_states = run(hold_only.replace(hold_retry=False))
     free, free_states = run(free_cfg)
-    assert [st.iteration for st in states] == list(range(7))
-    assert [st.restarted for st in states] == [False] * 3 + [True, False, True, False]
-    for a, b in zip(states[3:5], held_states[1:]):
+    assert [st.iteration for st in states] == list(range(9))
+    assert [st.restarted for st in states] == [False] * 3 + [True, False] * 3
+    for a, b in zip(states[3:5], weak_states[1:]):
         assert torch.equal(a.handles, b.handles) and a.losses == b.losses
-    for a, b in zip(states[5:], free_states[1:]):
+    for a, b in zip(states[5:7], held_states[1:]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    for a, b in zip(states[7:], free_states[1:]):
         assert torch.equal(a.handles, b.handles) and a.losses == b.losses
     assert torch.equal(both.ws[0], free.ws[0])
-    # the metric changed the first attempt: not the hold-only run's first steps
+    # the metric changed the first attempt: not the hold-only run's first steps, nor the weakened metric's
     assert not torch.equal(states[2].handles, held_states[2].handles)
+    assert not torch.equal(states[2].handles, weak_states[2].handles)
+    assert not torch.equal(weak_states[2].handles, held_states[2].handles)
+
+
+def test_metric_growth_weakens_the_damping_at_slow_pace_checks(chair, monkeypatch):
+    """metric_growth multiplies far_metric at every pace check that finds the drag too slow: the run is the fixed
+    damping's up to the check, then steps with the filter e (J^T J / m + e I)^-1 of the grown e (checked against J
+    itself). 1 (the default) is a fixed damping, outside every digest."""
+    import tow3d_warp.edit as edit_mod
+    from tow3d_warp.evaluation.runner import edit_config_digest
+
+    assert EditConfig().metric_growth == 1.0
+    assert edit_config_digest("tow3d", {"metric_growth": 1.0}) == edit_config_digest("tow3d")
+    assert edit_config_digest("tow3d", {"metric_growth": 2.0}) != edit_config_digest("tow3d")
+    with pytest.raises(EditError, match=r"^EditConfig.metric_growth must be a number >= 1 \(1: a fixed damping\), "
+                                        r"got 0.5$"):
+        EditConfig(metric_growth=0.5)
+    monkeypatch.setattr(edit_mod, "pace_short", lambda history, it, config: it == 2)  # one slow check, after it 2
+    cfg = config_for_method("structure-only", max_iters=4, **{**FAST, **METRIC, "hold_retry": False})
+
+    def run(config):
+        s = EditSession(chair, seed=3)
+        h, t = _top_handle(s)
+        s.set_drag(h[None], t[None])
+        return s, _run(s, config)
+
+    fixed, fixed_states = run(cfg)
+    grown, grown_states = run(cfg.replace(metric_growth=4.0))
+    for a, b in zip(fixed_states[:3], grown_states[:3]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
+    assert not torch.equal(fixed_states[4].handles, grown_states[4].handles)
+    assert fixed._drag.setup["metric_filter"][0] == pytest.approx(0.1)
+    e_rel, filt = grown._drag.setup["metric_filter"]
+    assert e_rel == pytest.approx(0.4)
+    first = EditSession(chair, seed=3)  # J at the drag's first shape, where the run took it
+    h, t = _top_handle(first)
+    first.set_drag(h[None], t[None])
+    J = first.far_jacobian(cfg).double()
+    G = J.T @ J / J.shape[0]
+    e = 0.4 * float(torch.linalg.eigvalsh(G).clamp_min(0).mean())
+    lhs = filt.double() @ (G + e * torch.eye(G.shape[0], dtype=G.dtype))
+    assert float((lhs - e * torch.eye(G.shape[0], dtype=G.dtype)).abs().max()) < 1e-3 * e
 
 
 def test_retry_continue_goes_on_from_where_the_attempt_stopped(chair):

@@ -104,20 +104,22 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert rc == 0 and tl.frames == [0, 1, 2] and tl.config["hold_weight"] == 0.0 and "hold_retry" not in text
     assert tl.config["far_metric"] == 0.0  # --no-hold turns the metric off too
     assert "stopped at --max-iters 2 before" in text
-    # the metric with the hold (the defaults; a quicker Jacobian): the ladder's three attempts (both, the hold
-    # alone, neither), each message once
+    # the metric with the hold (the defaults; a quicker Jacobian): the ladder's four attempts (both, the metric
+    # weakened, the hold alone, neither), each message once, and one Jacobian for all
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "2", "--no-png",
                     "--set", "n_structure=32", "--set", "hold_points=48", "--set", "rows=12:"))
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert read_timeline(out).frames == list(range(7))
+    assert read_timeline(out).frames == list(range(9))
     assert text.count("taking the far-field metric's Jacobian") == 1
-    assert text.count("(hold_retry)") == 2
+    assert text.count("(hold_retry)") == 3
+    assert ("the far-field hold and metric kept the drag from its targets in 2 iterations: starting again from the "
+            "first shape with the far-field metric weakened (0.3 to 1) (hold_retry)") in text
     assert ("the far-field hold and metric kept the drag from its targets in 2 iterations: starting again from the "
             "first shape without the far-field metric (the hold alone) (hold_retry)") in text
     assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
             "shape without it (hold_retry)") in text
-    assert f"{out}: 7 frames (6 iterations" in text and "stopped at --max-iters 2 (3 times: hold_retry)" in text
+    assert f"{out}: 9 frames (8 iterations" in text and "stopped at --max-iters 2 (4 times: hold_retry)" in text
     # a hold radius that covers the whole shape: no far field, so no Jacobian and no word of one
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "1", "--no-png",
                     "--set", "n_structure=32", "--set", "far_metric=0.1", "--set", "hold_radius=5.0",

@@ -304,11 +304,11 @@ def test_eval_end_to_end_resume_and_report(tmp_path, capsys, monkeypatch):
     for method in ("drag3d", "tow3d"):
         e = res["entries"][f"car-t01/{method}"]
         # ToW3D's far-field hold and metric keep the drag short in 2 iterations: the retry ladder runs 2 more with
-        # the hold alone, then 2 without either
+        # the metric weakened, 2 with the hold alone, then 2 without either
         retry = method == "tow3d"
         assert e["status"] == "ok" and e["max_iters"] == 2 and e["reached"] is False
-        assert e["iterations"] == (6 if retry else 2) and e["hold_retry_at"] == (2 if retry else None)
-        assert e["hold_retries_at"] == ([2, 4] if retry else [])
+        assert e["iterations"] == (8 if retry else 2) and e["hold_retry_at"] == (2 if retry else None)
+        assert e["hold_retries_at"] == ([2, 4, 6] if retry else [])
         assert e["initial_distances"] == pytest.approx([SIZES[e["size"]]], abs=1e-4)
         assert e["final_max_distance"] < e["initial_distances"][0]
         assert e["wall_time_s"] > 0 and len(e["image"]["per_view"]["psnr"]) == 2
@@ -941,3 +941,54 @@ def test_entries_are_keyed_by_the_configuration_they_ran_with(tmp_path, monkeypa
             f"its tow3d entries were computed with another EditConfig (digest "
             f"{R.edit_config_digest('tow3d', {'far_metric': 0.5})}) than those in")):
         R.merge_results(tmp_path / "merged", [other_tow])
+
+
+def test_merge_carries_first_attempt_entries_across_retry_only_fields(tmp_path):
+    """retry_metric only acts after a first attempt that hits max_iters: its rung is out of the digest where it is
+    skipped (the engines before it give the same digest), and a merge takes the entries of the configuration
+    without it where their edit finished in its first attempt (marked carried_from), never the retried ones, and
+    only into entries of the configuration with it."""
+    from tow3d_warp.evaluation import runner as R
+
+    assert EditConfig().retry_metric == 1.0 and EditConfig().far_metric < 1.0
+    before = R.edit_config_digest("tow3d", {"retry_metric": 0.0})
+    assert before != R.edit_defaults_digest("tow3d")
+    # skipped rungs are inert: at or below far_metric, or with the metric off
+    assert R.edit_config_digest("tow3d", {"retry_metric": EditConfig().far_metric}) == before
+    assert R.edit_config_digest("tow3d", {"far_metric": 0.0, "retry_metric": 0.0}) == \
+        R.edit_config_digest("tow3d", {"far_metric": 0.0})
+    assert R.edit_config_digest("drag3d", {"retry_metric": 0.0}) == R.edit_defaults_digest("drag3d")
+
+    def folder(name, config, entries):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "results.json").write_text(json.dumps({
+            "format": R.RESULTS_FORMAT, "format_version": R.RESULTS_FORMAT_VERSION,
+            "suite": {"name": "default", "digest": "s" * 64}, "models": {"car": "c" * 64},
+            "settings": R.EvalSettings(out=d, config=config).key(), "runs": [],
+            "entries": {f"{t}/{m}": {"task": t, "method": m, "status": st, "hold_retries_at": r,
+                                     "hold_retry_at": r[0] if r else None, "continued_at": None, "psnr": p}
+                        for t, m, st, r, p in entries}}))
+        return d
+
+    new = folder("new", {}, [("car-t01", "tow3d", "ok", [200], 21.0)])
+    old = folder("old", {"retry_metric": 0.0}, [
+        ("car-t01", "tow3d", "ok", [200], 20.0),  # retried there: run again here, not carried
+        ("car-t02", "tow3d", "ok", [], 22.0), ("car-t03", "tow3d", "ok", [], 23.0),
+        ("car-t04", "tow3d", "ok", [200, 400], 19.0), ("car-t05", "tow3d", "failed", [], None),
+        ("car-t02", "drag3d", "ok", [], 18.0)])
+    store, added = R.merge_results(tmp_path / "merged", [new, old])
+    assert added == 4
+    assert sorted(store.entries) == ["car-t01/tow3d", "car-t02/drag3d", "car-t02/tow3d", "car-t03/tow3d"]
+    assert store.entries["car-t01/tow3d"]["psnr"] == 21.0 and "carried_from" not in store.entries["car-t01/tow3d"]
+    assert [store.entries[f"car-t0{i}/tow3d"]["carried_from"] for i in (2, 3)] == [before] * 2
+    assert "carried_from" not in store.entries["car-t02/drag3d"]
+    assert store.header["settings"]["edit_config"]["tow3d"] == R.edit_defaults_digest("tow3d")
+    # the other way round (the configuration without it first) is refused, as any other configuration
+    with pytest.raises(R.EvalError, match=r"its tow3d entries were computed with another EditConfig \(digest "
+                                          + R.edit_defaults_digest("tow3d")):
+        R.merge_results(tmp_path / "reversed", [old, new])
+    assert not (tmp_path / "reversed" / "results.json").exists()
+    other = folder("other", {"retry_metric": 0.0, "lr": 0.5}, [("car-t06", "tow3d", "ok", [], 20.0)])
+    with pytest.raises(R.EvalError, match=r"its tow3d entries were computed with another EditConfig"):
+        R.merge_results(tmp_path / "merged", [other])

@@ -223,14 +223,23 @@ class EditConfig:
         hold_retry: with the hold or the far-field metric (below) on, a run that hits ``max_iters`` without
             reaching its targets starts again from the shape it started from (for a new drag, its first shape)
             without them, for up to ``max_iters`` more iterations (so a run can take twice ``max_iters``); with
-            both on it starts again with the hold alone first, and then, if that too hits ``max_iters``, without
-            either (``retry_configs``; three times ``max_iters`` at most). They block or slow edits whose intended
-            change is global (taller, longer legs), and these finish without them. The first state of each retry
-            has ``restarted`` set. False: the run stops at ``max_iters``.
+            both on it starts again with the metric weakened first (``retry_metric``), then with the hold alone,
+            and then, if that too hits ``max_iters``, without either (``retry_configs``; four times ``max_iters``
+            at most). They block or slow edits whose intended change is global (taller, longer legs), and these
+            finish without them. The first state of each retry has ``restarted`` set. False: the run stops at
+            ``max_iters``.
         retry_continue: with ``hold_retry``, an attempt with the far-field terms that hits ``max_iters`` first goes
             on from where it stopped, without them, for up to this many iterations (twenty-fourth session; the
             first state of that continuation has ``continued`` set); only if that too falls short does the retry
             ladder start again from the first shape. 0 (the default): no continuation.
+        retry_metric: with the far-field metric on and ``hold_retry``, the first retry starts again from the first
+            shape with the same terms and ``far_metric`` raised to this (a weaker damping: twenty-seventh session,
+            docs/METHOD.md "A weakened metric as the first retry"), before the ladder drops the metric; at or below
+            ``far_metric`` (0, say) that rung is skipped, the ladder of the twenty-sixth session. Default 1.0.
+        metric_growth: with the far-field metric on, its ``far_metric`` (the damping's ``e``) is multiplied by this
+            at every pace check that finds the drag too slow, as the hold's weight is by ``hold_decay``, so a drag
+            that needs the far field to give gets a weaker damping during the attempt rather than in a retry
+            (twenty-seventh session; docs/METHOD.md). 1 (the default): a fixed damping.
         far_metric: the structure module's **far-field metric** (twentieth session; beyond the paper;
             docs/METHOD.md has the measurement). At the start of a drag, J, the Jacobian of the far-field SDF (the
             hold's lattice, each point weighted by the square root of its ramp) with respect to the optimised rows
@@ -312,6 +321,8 @@ class EditConfig:
     hold_decay: float = 0.5
     hold_retry: bool = True
     retry_continue: int = 0
+    retry_metric: float = 1.0
+    metric_growth: float = 1.0
     far_metric: float = 0.3
     far_metric_empty: float = 0.1
     far_metric_empty_points: int = 2000
@@ -348,7 +359,7 @@ class EditConfig:
                      "track_patch_spacing", "hold_radius"):
             pos(name)
         for name in ("stop_distance", "data_weight", "w_motion", "w_geo", "w_sem", "w_keep", "structure_free_radius",
-                     "w_sdf", "step_min", "hold_weight", "far_metric", "far_metric_empty"):
+                     "w_sdf", "step_min", "hold_weight", "far_metric", "far_metric_empty", "retry_metric"):
             pos(name, allow_zero=True)
         for name in ("max_iters", "patch_radius", "structure_patch_radius", "arap_rounds", "arap_iterations",
                      "mesh_band", "track_project", "track_patch_radius", "retry_continue"):
@@ -362,6 +373,10 @@ class EditConfig:
         if (not isinstance(self.motion_anchor, (int, float)) or isinstance(self.motion_anchor, bool)
                 or not 0.0 <= self.motion_anchor <= 1.0):
             raise EditError(f"EditConfig.motion_anchor must be a number in [0, 1], got {self.motion_anchor!r}")
+        if (not isinstance(self.metric_growth, (int, float)) or isinstance(self.metric_growth, bool)
+                or not math.isfinite(self.metric_growth) or self.metric_growth < 1):
+            raise EditError(f"EditConfig.metric_growth must be a number >= 1 (1: a fixed damping), got "
+                            f"{self.metric_growth!r}")
         if (not isinstance(self.hold_decay, (int, float)) or isinstance(self.hold_decay, bool)
                 or not 0.0 < self.hold_decay <= 1.0):
             raise EditError(f"EditConfig.hold_decay must be a number in (0, 1], got {self.hold_decay!r}")
@@ -827,8 +842,8 @@ class EditSession:
     def _run(self, config: EditConfig, drag: "_Drag", start: int, stop: int, encoder, t0: float,
              meshes: bool = True):
         """One run: the attempt with the config; with the far-field hold or metric on and ``hold_retry``, an attempt
-        that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the hold alone, then neither;
-        or neither), from the shape this run started from."""
+        that hits ``max_iters`` is followed by the next of ``retry_configs(config)`` (the metric weakened, the hold
+        alone, then neither; or fewer of them), from the shape this run started from."""
         config = self._metric_config(drag, config)
         attempts = [(c, True) for c in [config] + retry_configs(config)]
         if len(attempts) > 1 and config.retry_continue > 0:  # go on from where the first attempt stopped first
@@ -930,6 +945,7 @@ class EditSession:
             if metric is _STOPPED:
                 yield dataclasses.replace(state, stop_reason="stopped")
                 return
+        metric_e = config.far_metric  # (grows by metric_growth at the pace checks that find the drag too slow)
         adam = torch.optim.Adam if metric is None else ScalarAdam
         opt = adam([param], lr=config.lr)
         opt_shove = adam([param], lr=config.shove_lr) if (config.structure or config.semantic) else None
@@ -1079,6 +1095,9 @@ class EditSession:
                 if reason is None:
                     if hold_w > 0 and pace_short(distance_history, it, config):
                         hold_w *= config.hold_decay
+                    if metric is not None and config.metric_growth > 1 and pace_short(distance_history, it, config):
+                        metric_e *= config.metric_growth  # (the filter is a function of e: J's eigenpairs are kept)
+                        metric = self._far_metric(drag, config.replace(far_metric=metric_e))
                     lr_now = boosted_lr(lr_now, distance_history, it, config)
                     if lr_now != lr_used:
                         for group in opt.param_groups:
@@ -1648,36 +1667,52 @@ class ScalarAdam:
 
 
 def retry_configs(config: EditConfig) -> list[EditConfig]:
-    """The attempts that follow a run that hits ``max_iters`` (``EditConfig.hold_retry``), in order: with both the
-    far-field hold and the metric on, the hold alone, then neither; with one of them, neither. Empty when the config
-    does not retry (``EditConfig.hold_retries``)."""
+    """The attempts that follow a run that hits ``max_iters`` (``EditConfig.hold_retry``), in order: with the
+    far-field metric on and ``retry_metric`` above ``far_metric``, first the same terms with the metric weakened to
+    ``retry_metric``; then, with both the far-field hold and the metric on, the hold alone; then neither. Empty when
+    the config does not retry (``EditConfig.hold_retries``)."""
     if not config.hold_retries:
         return []
-    free = config.replace(hold_weight=0.0, far_metric=0.0)
+    steps = []
+    if config.far_metric > 0 and config.retry_metric > config.far_metric:
+        steps.append(config.replace(far_metric=config.retry_metric))
     if config.hold_weight > 0 and config.far_metric > 0:
-        return [config.replace(far_metric=0.0), free]
-    return [free]
+        steps.append(config.replace(far_metric=0.0))
+    steps.append(config.replace(hold_weight=0.0, far_metric=0.0))
+    return steps
 
 
 def retry_plan(config: EditConfig) -> str:
-    """The retries of ``config`` in words, for messages: "without the far-field metric, then without either",
-    "without the far-field hold", ... ("" when it does not retry)."""
-    steps = retry_configs(config)
-    if not steps:
-        return ""
-    if len(steps) == 2:
-        return "without the far-field metric, then without either"
-    return f"without the {config.far_field_terms}"
+    """The retries of ``config`` in words, for messages: "with the far-field metric weakened, then without it, then
+    without either", "without the far-field metric, then without either", "without the far-field hold", ... (""
+    when it does not retry)."""
+    words, before = [], config
+    for after in retry_configs(config):
+        if after.far_metric > before.far_metric:
+            words.append("with the far-field metric weakened")
+        elif after.hold_weight > 0:
+            words.append("without the far-field metric" if not words else "then without it")
+        elif not words:
+            words.append(f"without the {config.far_field_terms}")
+        else:
+            words.append("then without either" if config.hold_weight > 0 and config.far_metric > 0
+                         else "then without it")
+        before = after
+    return ", ".join(words)
 
 
 def retry_message(config: EditConfig, n: int, where: str = "the first shape") -> str:
-    """The message for the n-th retry (1, 2) of a run with ``config``: what kept the drag from its targets and what
-    the next attempt starts without, e.g. "the far-field hold kept the drag from its targets in 200 iterations:
+    """The message for the n-th retry (1, 2, ...) of a run with ``config``: what kept the drag from its targets and
+    what the next attempt starts with, e.g. "the far-field hold kept the drag from its targets in 200 iterations:
     starting again from the first shape without it"."""
     steps = retry_configs(config)
     if not 1 <= n <= len(steps):
         raise ValueError(f"a run with this config retries {len(steps)} time(s), not {n}")
     before, after = (config if n == 1 else steps[n - 2]), steps[n - 1]
+    head = f"the {before.far_field_terms} kept the drag from its targets in {config.max_iters} iterations: starting " \
+           f"again from {where}"
+    if after.far_metric > before.far_metric:
+        return f"{head} with the far-field metric weakened ({before.far_metric:g} to {after.far_metric:g})"
     dropped = [w for w, a, b in (("hold", before.hold_weight, after.hold_weight),
                                  ("metric", before.far_metric, after.far_metric)) if a > 0 and b == 0]
     if after.hold_weight == after.far_metric == 0:  # everything that was on
@@ -1686,8 +1721,7 @@ def retry_message(config: EditConfig, n: int, where: str = "the first shape") ->
         without = f"the far-field {' and '.join(dropped)}"
     if after.hold_weight > 0:
         without += " (the hold alone)"
-    return (f"the {before.far_field_terms} kept the drag from its targets in {config.max_iters} iterations: starting "
-            f"again from {where} without {without}")
+    return f"{head} without {without}"
 
 
 def continue_message(config: EditConfig) -> str:

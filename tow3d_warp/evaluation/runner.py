@@ -22,7 +22,7 @@ Per entry, beside results.json:
 An entry holds: status ("ok" or "failed" with the error), iterations, stop_reason, reached (every tracked handle
 within ``stop_distance``, the engine's stop rule), hold_retry_at (the iteration after which the far-field hold's
 first retry started the drag again from its first shape, ``edit.retry_configs``, or None) and hold_retries_at (those
-of every retry: the metric's ladder can have two), continued_at (the iteration after which the attempt went on
+of every retry: the metric's ladder can have three), continued_at (the iteration after which the attempt went on
 without the far-field terms, ``EditConfig.retry_continue``, or None), initial/final handle-target distances, the
 distance from each target to the edited surface (independent of the tracker), wall time of the edit (the engine's
 loop, model and encoder loading excluded) and of the metrics, the image metrics (per view and mean), the mesh
@@ -131,18 +131,53 @@ METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",),
                          for k in ("far_metric", "far_metric_empty", "far_metric_empty_points")},
                       **{f"hold_{k}": ("tow3d", "structure-only")
                          for k in ("weight", "radius", "points", "decay", "retry")},
-                      "retry_continue": ("tow3d", "structure-only")}
+                      "retry_continue": ("tow3d", "structure-only"), "retry_metric": ("tow3d", "structure-only"),
+                      "metric_growth": ("tow3d", "structure-only")}
 # Fields that do nothing while every switch that reads them has its off value, left out of every digest then (so
 # adding an option that is off by default does not invalidate earlier entries): prefix -> ((switch, off value), ...).
 # The far-field metric reads the hold's points, radius and retry too.
 INERT_UNLESS = {"hold_": (("hold_weight", 0.0), ("far_metric", 0.0)), "far_metric": (("far_metric", 0.0),),
-                "retry_continue": (("retry_continue", 0),)}
+                "retry_continue": (("retry_continue", 0),), "metric_growth": (("metric_growth", 1.0),)}
+# retry_metric's rung only runs with the metric on and retry_metric above it (edit.retry_configs): otherwise it is
+# inert, and out of the digest, which is then that of the engines before it (twenty-sixth session and earlier).
+
+
+def _retry_metric_inert(full: dict) -> bool:
+    return not (full.get("far_metric", 0) > 0 and full.get("retry_metric", 0) > full.get("far_metric", 0))
+
+
+# Fields that only change what follows a first attempt that hits max_iters (edit.retry_configs), with the value that
+# leaves them out (the engines before them): an entry whose first attempt reached its targets is the same with any
+# value, so merge_results carries such entries of that configuration over (``carried_from``).
+RETRY_ONLY_FIELDS = {"retry_metric": 0.0}
+
+
+def _first_attempt_finished(e: dict) -> bool:
+    """Whether an entry's edit ended in its first attempt: no retry, no continuation, and no error."""
+    return e.get("status") == "ok" and not e.get("hold_retries_at") and e.get("continued_at") is None \
+        and e.get("hold_retry_at") is None
+
+
+def carry_digest(header: dict, method: str) -> str | None:
+    """The digest of the configuration whose ``method`` entries are this header's wherever their first attempt
+    finished: the header's configuration with RETRY_ONLY_FIELDS at their leaving-out values; None where that is the
+    header's own digest (the fields are already inert) or the header's configuration is not this engine's."""
+    s = header.get("settings") or {}
+    if defaults_digest_of(header, method) != edit_defaults_digest(method):
+        return None
+    try:
+        d = edit_config_digest(method, {**(s.get("config") or {}), **RETRY_ONLY_FIELDS})
+    except (TypeError, ValueError):
+        return None
+    return None if d == config_digest_of(header, method) else d
 
 
 def _read_fields(full: dict, method: str) -> dict:
     """The fields of an EditConfig's dict that ``method`` reads: without the method switches, the fields of
     METHOD_ONLY_FIELDS that are not the method's and those INERT_UNLESS finds switched off."""
     inert = [p for p, switches in INERT_UNLESS.items() if all(full.get(k) == off for k, off in switches)]
+    if _retry_metric_inert(full):
+        inert.append("retry_metric")
     return {k: v for k, v in full.items() if k not in ("structure", "semantic", "method")
             and method in METHOD_ONLY_FIELDS.get(k, (method,)) and not any(k.startswith(p) for p in inert)}
 
@@ -795,7 +830,12 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     latents/, previews/, renders/ and cache/emb/) are copied over whatever ``out`` holds under that name (leftovers
     of an interrupted run there); shared files (the originals' renders, the FD reference sets) are copied where
     ``out`` has none. Sources that are ``out`` itself or repeat an earlier source are skipped. Returns (store,
-    entries added)."""
+    entries added).
+
+    One exception to the one-configuration rule: entries of a method whose configuration is that of the entries
+    already taken with RETRY_ONLY_FIELDS at their leaving-out values (``carry_digest``; e.g. a run from before
+    ``retry_metric`` existed) are taken where their edit finished in its first attempt, which those fields never
+    change, marked ``carried_from`` (their own digest); the others (retried edits) are left out, to be run."""
     out = Path(out)
     target_path = out / "results.json"
     seen = {out.resolve()}
@@ -831,11 +871,16 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
             raise EvalError(f"{src.path}: was run with other settings than {target_path} (differ: "
                             f"{', '.join(diff)})")
         taken = {k: e for k, e in src.entries.items() if methods is None or e.get("method") in methods}
+        carried = set()  # methods whose entries here are of the configuration without the retry-only fields
         for m in sorted({e.get("method") for e in taken.values()} - {None}):
             d = config_digest_of(b, m)
             if m not in digests:
                 digests[m] = (d, src.path)
                 recorded[m] = (defaults_digest_of(b, m), overrides_of(b, m))
+            elif d is not None and digests[m][0] is not None and d == carry_digest(
+                    {"settings": {"config": recorded[m][1], "edit_defaults": {m: recorded[m][0]},
+                                  "edit_config": {m: digests[m][0]}}}, m):
+                carried.add(m)
             elif digests[m][0] != d or d is None:  # two configurations not known are not known to be one
                 raise EvalError(f"{src.path}: its {m} entries were computed with another EditConfig "
                                 f"({_defaults_note(d)}) than those in {digests[m][1]} "
@@ -847,6 +892,10 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
             models[cat] = sha
         run_map: dict[int, int] = {}
         for key, e in taken.items():
+            if e.get("method") in carried:
+                if key in entries or not _first_attempt_finished(e):
+                    continue  # (a retried edit of the other configuration: not this one's)
+                e = {**e, "carried_from": config_digest_of(b, e["method"])}
             if key in entries:
                 same = {k: v for k, v in entries[key].items() if k != "run"} == \
                     {k: v for k, v in e.items() if k != "run"}
