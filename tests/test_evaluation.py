@@ -984,6 +984,13 @@ def test_merge_carries_first_attempt_entries_across_retry_only_fields(tmp_path):
     assert [store.entries[f"car-t0{i}/tow3d"]["carried_from"] for i in (2, 3)] == [before] * 2
     assert "carried_from" not in store.entries["car-t02/drag3d"]
     assert store.header["settings"]["edit_config"]["tow3d"] == R.edit_defaults_digest("tow3d")
+    from tow3d_warp.evaluation.report import _carried_lines
+
+    assert _carried_lines(store.entries.values()) == [
+        f"- 2 tow3d entries were carried over from runs of configuration `{before}` (`tow3d eval --merge-from`): it "
+        "differs from this one only in fields that act after a first attempt that hits max_iters (retry_metric), and "
+        "these edits finished in their first attempt, so they are this configuration's too; the other entries of the "
+        "method were run with it."]
     # the other way round (the configuration without it first) is refused, as any other configuration
     with pytest.raises(R.EvalError, match=r"its tow3d entries were computed with another EditConfig \(digest "
                                           + R.edit_defaults_digest("tow3d")):

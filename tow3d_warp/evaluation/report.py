@@ -736,6 +736,19 @@ def _config_sentence(header: dict) -> str:
     return " EditConfig per method (the digest of the configuration its edits ran with): " + ", ".join(parts) + "."
 
 
+def _carried_lines(entries) -> list[str]:
+    """The report's lines on entries that ``merge_results`` carried over from a configuration without a retry-only
+    field (``carried_from``): one per method and configuration."""
+    carried: dict = {}
+    for e in entries:
+        if e.get("carried_from"):
+            carried.setdefault((e["method"], e["carried_from"]), []).append(e)
+    return [f"- {len(ce)} {m} entries were carried over from runs of configuration `{d}` (`tow3d eval --merge-from`): "
+            "it differs from this one only in fields that act after a first attempt that hits max_iters "
+            "(retry_metric), and these edits finished in their first attempt, so they are this configuration's too; "
+            "the other entries of the method were run with it." for (m, d), ce in sorted(carried.items())]
+
+
 def _command(run) -> str:
     argv = run.get("argv")
     if argv is None:
@@ -774,15 +787,7 @@ def write_report(store: ResultsStore, settings: EvalSettings, suite, *, runner=N
                  + (" (interrupted)" if r.get("interrupted") else ""))
     if len(devices) > 1:
         L.append(f"- Entries come from several devices ({', '.join(devices)}): compare wall times per device only.")
-    carried: dict = {}
-    for e in es:
-        if e.get("carried_from"):
-            carried.setdefault((e["method"], e["carried_from"]), []).append(e)
-    for (m, d), ce in sorted(carried.items()):
-        L.append(f"- {len(ce)} {m} entries were carried over from runs of configuration `{d}` (`tow3d eval "
-                 "--merge-from`): it differs from this one only in fields that act after a first attempt that hits "
-                 "max_iters (retry_metric), and these edits finished in their first attempt, so they are this "
-                 "configuration's too; the other entries of the method were run with it.")
+    L += _carried_lines(es)
     k = store.header.get("settings") or {}
     L += ["", (f"Settings: max_iters {k.get('max_iters')}, {k.get('n_views')} evaluation views at "
                f"{k.get('render_resolution')} px, {k.get('surface_points')} surface samples per mesh, FD reference "
