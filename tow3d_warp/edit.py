@@ -239,7 +239,9 @@ class EditConfig:
         metric_growth: with the far-field metric on, its ``far_metric`` (the damping's ``e``) is multiplied by this
             at every pace check that finds the drag too slow, as the hold's weight is by ``hold_decay``, so a drag
             that needs the far field to give gets a weaker damping during the attempt rather than in a retry
-            (twenty-seventh session; docs/METHOD.md). 1 (the default): a fixed damping.
+            (twenty-seventh session; docs/METHOD.md, "A weakened metric as the first retry": at 2, on 15 tune drags,
+            a third fewer iterations but PSNR lower on 11 and the Hausdorff distance higher on 11). 1 (the
+            default): a fixed damping.
         far_metric: the structure module's **far-field metric** (twentieth session; beyond the paper;
             docs/METHOD.md has the measurement). At the start of a drag, J, the Jacobian of the far-field SDF (the
             hold's lattice, each point weighted by the square root of its ramp) with respect to the optimised rows
