@@ -673,7 +673,7 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
     with pytest.raises(EditError, match=r"^EditConfig.retry_metric must be a non-negative number, got -1.0$"):
         cfg.replace(retry_metric=-1.0)
     assert retry_message(cfg, 1) == ("the far-field hold and metric kept the drag from its targets in 2 iterations: "
-                                     "starting again from the first shape with the far-field metric weakened (0.1 "
+                                     "starting again from the first shape, with the far-field metric weakened (0.1 "
                                      "to 1)")
     assert retry_message(cfg, 2) == ("the far-field hold and metric kept the drag from its targets in 2 iterations: "
                                      "starting again from the first shape without the far-field metric (the hold "
@@ -698,6 +698,11 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
 
     both, states = run(cfg)
     assert both._drag.setup["metric_filter"][1] is not None
+    # the first attempt does not depend on the ladder behind it (what the evaluation's carried entries rest on)
+    _, before_states = run(cfg.replace(retry_metric=0.0))
+    assert [st.iteration for st in before_states] == list(range(7))
+    for a, b in zip(states[:3], before_states[:3]):
+        assert torch.equal(a.handles, b.handles) and a.losses == b.losses
     weakened, weak_states = run(weak.replace(hold_retry=False))
     held, held_states = run(hold_only.replace(hold_retry=False))
     free, free_states = run(free_cfg)

@@ -114,19 +114,22 @@ def test_edit_cli_reports_the_holds_retry(handle, tmp_path, capsys):
     assert text.count("taking the far-field metric's Jacobian") == 1
     assert text.count("(hold_retry)") == 3
     assert ("the far-field hold and metric kept the drag from its targets in 2 iterations: starting again from the "
-            "first shape with the far-field metric weakened (0.3 to 1) (hold_retry)") in text
+            "first shape, with the far-field metric weakened (0.3 to 1) (hold_retry)") in text
     assert ("the far-field hold and metric kept the drag from its targets in 2 iterations: starting again from the "
             "first shape without the far-field metric (the hold alone) (hold_retry)") in text
     assert ("the far-field hold kept the drag from its targets in 2 iterations: starting again from the first "
             "shape without it (hold_retry)") in text
     assert f"{out}: 9 frames (8 iterations" in text and "stopped at --max-iters 2 (4 times: hold_retry)" in text
-    # a hold radius that covers the whole shape: no far field, so no Jacobian and no word of one
+    # a hold radius that covers the whole shape: no far field, so no Jacobian and no word of one, and the retry
+    # the run takes is the one its messages name (the metric off: no weakened rung)
     rc = main(_args(handle, out, "--method", "structure-only", "--max-iters", "1", "--no-png",
-                    "--set", "n_structure=32", "--set", "far_metric=0.1", "--set", "hold_radius=5.0",
-                    "--set", "hold_retry=false"))
+                    "--set", "n_structure=32", "--set", "far_metric=0.1", "--set", "hold_radius=5.0"))
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert "Jacobian" not in text and read_timeline(out).frames == [0, 1]
+    assert "Jacobian" not in text and read_timeline(out).frames == [0, 1, 2]
+    assert text.count("(hold_retry)") == 1 and "weakened" not in text
+    assert ("the far-field hold kept the drag from its targets in 1 iterations: starting again from the first shape "
+            "without it (hold_retry)") in text
 
 
 def test_task_file(handle, tmp_path, capsys):

@@ -967,7 +967,8 @@ def test_merge_carries_first_attempt_entries_across_retry_only_fields(tmp_path):
             "suite": {"name": "default", "digest": "s" * 64}, "models": {"car": "c" * 64},
             "settings": R.EvalSettings(out=d, config=config).key(), "runs": [],
             "entries": {f"{t}/{m}": {"task": t, "method": m, "status": st, "hold_retries_at": r,
-                                     "hold_retry_at": r[0] if r else None, "continued_at": None, "psnr": p}
+                                     "hold_retry_at": r[0] if r else None, "continued_at": None, "psnr": p,
+                                     "iterations": 200 * len(r) + 100, "max_iters": 200}
                         for t, m, st, r, p in entries}}))
         return d
 
@@ -976,7 +977,10 @@ def test_merge_carries_first_attempt_entries_across_retry_only_fields(tmp_path):
         ("car-t01", "tow3d", "ok", [200], 20.0),  # retried there: run again here, not carried
         ("car-t02", "tow3d", "ok", [], 22.0), ("car-t03", "tow3d", "ok", [], 23.0),
         ("car-t04", "tow3d", "ok", [200, 400], 19.0), ("car-t05", "tow3d", "failed", [], None),
-        ("car-t02", "drag3d", "ok", [], 18.0)])
+        ("car-t06", "tow3d", "ok", [], 20.5), ("car-t02", "drag3d", "ok", [], 18.0)])
+    h = json.loads((old / "results.json").read_text())
+    h["entries"]["car-t06/tow3d"]["continued_at"] = 200  # went on without the far-field terms: not carried
+    (old / "results.json").write_text(json.dumps(h))
     store, added = R.merge_results(tmp_path / "merged", [new, old])
     assert added == 4
     assert sorted(store.entries) == ["car-t01/tow3d", "car-t02/drag3d", "car-t02/tow3d", "car-t03/tow3d"]
@@ -989,8 +993,14 @@ def test_merge_carries_first_attempt_entries_across_retry_only_fields(tmp_path):
     assert _carried_lines(store.entries.values()) == [
         f"- 2 tow3d entries were carried over from runs of configuration `{before}` (`tow3d eval --merge-from`): it "
         "differs from this one only in fields that act after a first attempt that hits max_iters (retry_metric), and "
-        "these edits finished in their first attempt, so they are this configuration's too; the other entries of the "
+        "these edits ended in their first attempt, so they are this configuration's too; the other entries of the "
         "method were run with it."]
+    # a later entry of the configuration itself replaces a carried one (a rerun of the task)
+    rerun = folder("rerun", {}, [("car-t02", "tow3d", "ok", [], 22.5)])
+    store, added = R.merge_results(tmp_path / "merged2", [new, old, rerun])
+    assert added == 4 and store.entries["car-t02/tow3d"]["psnr"] == 22.5
+    assert "carried_from" not in store.entries["car-t02/tow3d"]
+    assert store.entries["car-t03/tow3d"]["carried_from"] == before
     # the other way round (the configuration without it first) is refused, as any other configuration
     with pytest.raises(R.EvalError, match=r"its tow3d entries were computed with another EditConfig \(digest "
                                           + R.edit_defaults_digest("tow3d")):

@@ -99,6 +99,9 @@ class FakeSession:
     def metric_takes_jacobian(self, config):
         return self.jacobian_delay is not None
 
+    def run_config(self, config):
+        return config
+
     def commit(self):
         self._drag = None
 

@@ -222,10 +222,10 @@ class EditConfig:
             fewer large drags; 0 turns it off, ToW3D as the paper has it (docs/METHOD.md has the measurements).
         hold_retry: with the hold or the far-field metric (below) on, a run that hits ``max_iters`` without
             reaching its targets starts again from the shape it started from (for a new drag, its first shape)
-            without them, for up to ``max_iters`` more iterations (so a run can take twice ``max_iters``); with
-            both on it starts again with the metric weakened first (``retry_metric``), then with the hold alone,
-            and then, if that too hits ``max_iters``, without either (``retry_configs``; four times ``max_iters``
-            at most). They block or slow edits whose intended change is global (taller, longer legs), and these
+            without them, for up to ``max_iters`` more iterations; with the metric on it first starts again with
+            the metric weakened (``retry_metric``), with both on then with the hold alone, and then, if that too
+            hits ``max_iters``, without either (``retry_configs``: twice ``max_iters`` in all with the hold alone,
+            three times with the metric alone, four times with both, and ``retry_continue`` more). They block or slow edits whose intended change is global (taller, longer legs), and these
             finish without them. The first state of each retry has ``restarted`` set. False: the run stops at
             ``max_iters``.
         retry_continue: with ``hold_retry``, an attempt with the far-field terms that hits ``max_iters`` first goes
@@ -1098,7 +1098,9 @@ class EditSession:
                     if hold_w > 0 and pace_short(distance_history, it, config):
                         hold_w *= config.hold_decay
                     if metric is not None and config.metric_growth > 1 and pace_short(distance_history, it, config):
-                        metric_e *= config.metric_growth  # (the filter is a function of e: J's eigenpairs are kept)
+                        # (the filter is a function of e: J's eigenpairs are kept; at 1e6 times the mean eigenvalue
+                        # it is the identity to 1e-6, so e grows no further)
+                        metric_e = min(metric_e * config.metric_growth, 1e6)
                         metric = self._far_metric(drag, config.replace(far_metric=metric_e))
                     lr_now = boosted_lr(lr_now, distance_history, it, config)
                     if lr_now != lr_used:
@@ -1345,6 +1347,12 @@ class EditSession:
         if dist.numel() and float(dist.max()) <= config.stop_distance:  # the run stops at iteration 0: reached
             return False
         return drag.setup.get("metric_key") != self._metric_key(config)
+
+    def run_config(self, config: EditConfig) -> EditConfig:
+        """``config`` as a run of the current drag uses it (``_metric_config``: the far-field metric off where no
+        hold point lies beyond ``hold_radius`` of the drag), for what a caller says of the run: its retries
+        (``retry_plan``, ``retry_message``) follow this one. ``config`` itself without a drag."""
+        return config if self._drag is None else self._metric_config(self._drag, config)
 
     def _metric_config(self, drag: _Drag, config: EditConfig) -> EditConfig:
         """``config`` as a run of ``drag`` uses it: the far-field metric off where no hold point lies beyond
@@ -1714,7 +1722,7 @@ def retry_message(config: EditConfig, n: int, where: str = "the first shape") ->
     head = f"the {before.far_field_terms} kept the drag from its targets in {config.max_iters} iterations: starting " \
            f"again from {where}"
     if after.far_metric > before.far_metric:
-        return f"{head} with the far-field metric weakened ({before.far_metric:g} to {after.far_metric:g})"
+        return f"{head}, with the far-field metric weakened ({before.far_metric:g} to {after.far_metric:g})"
     dropped = [w for w, a, b in (("hold", before.hold_weight, after.hold_weight),
                                  ("metric", before.far_metric, after.far_metric)) if a > 0 and b == 0]
     if after.hold_weight == after.far_metric == 0:  # everything that was on

@@ -269,6 +269,7 @@ def edit_main(argv) -> int:
                    dynamic_ncols=True)
     # the far-field metric's Jacobian comes after iteration 0, before the first step (docs/EDITING.md)
     jacobian = session.metric_takes_jacobian(config)
+    told = session.run_config(config)  # what the messages say of the retries: the ladder the run takes
     first = last = None
     n_retry = 0
     continued = False
@@ -283,8 +284,8 @@ def edit_main(argv) -> int:
                 if state.restarted or state.continued:
                     n_retry += state.restarted
                     continued = continued or state.continued
-                    msg = (f"{continue_message(config)} (retry_continue)" if state.continued
-                           else f"{retry_message(config, n_retry)} (hold_retry)")
+                    msg = (f"{continue_message(told)} (retry_continue)" if state.continued
+                           else f"{retry_message(told, n_retry)} (hold_retry)")
                     if bar is not None:
                         bar.total += config.retry_continue if state.continued else config.max_iters
                         bar.write(msg)

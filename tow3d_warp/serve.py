@@ -701,9 +701,10 @@ class EditorServer:
                     self._drag_dirty = False
                     self.history = []
             self._run_index += 1
+            told = session.run_config(config)  # what the messages say of the retries: the ladder the run takes
             self._message(f"running {METHOD_LABELS[config.method]} (up to {config.max_iters} iterations"
-                          + (f", and as many more {retry_plan(config)} if the {config.far_field_terms} keeps the "
-                             "drag from its targets" if config.hold_retries else "") + ") ...")
+                          + (f", and as many more {retry_plan(told)} if the {told.far_field_terms} keeps the "
+                             "drag from its targets" if told.hold_retries else "") + ") ...")
             jacobian = session.metric_takes_jacobian(config)
             if jacobian:
                 self._message("the far-field metric: this run takes its Jacobian after the first state (one "
@@ -722,9 +723,9 @@ class EditorServer:
                 last = state
                 if state.restarted:
                     n_retry += 1
-                    self._message(retry_message(config, n_retry, where="where this run started"))
+                    self._message(retry_message(told, n_retry, where="where this run started"))
                 if state.continued:
-                    self._message(continue_message(config))
+                    self._message(continue_message(told))
                 self._record(state, first_it, time.perf_counter() - t_first)
         except EditError as exc:
             self._message(str(exc), "error", client)

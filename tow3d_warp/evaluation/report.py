@@ -743,10 +743,13 @@ def _carried_lines(entries) -> list[str]:
     for e in entries:
         if e.get("carried_from"):
             carried.setdefault((e["method"], e["carried_from"]), []).append(e)
+    from .runner import RETRY_ONLY_FIELDS
+
+    fields = ", ".join(RETRY_ONLY_FIELDS)
     return [f"- {len(ce)} {m} entries were carried over from runs of configuration `{d}` (`tow3d eval --merge-from`): "
-            "it differs from this one only in fields that act after a first attempt that hits max_iters "
-            "(retry_metric), and these edits finished in their first attempt, so they are this configuration's too; "
-            "the other entries of the method were run with it." for (m, d), ce in sorted(carried.items())]
+            f"it differs from this one only in fields that act after a first attempt that hits max_iters ({fields}), "
+            "and these edits ended in their first attempt, so they are this configuration's too; the other entries "
+            "of the method were run with it." for (m, d), ce in sorted(carried.items())]
 
 
 def _command(run) -> str:

@@ -147,15 +147,17 @@ def _retry_metric_inert(full: dict) -> bool:
 
 
 # Fields that only change what follows a first attempt that hits max_iters (edit.retry_configs), with the value that
-# leaves them out (the engines before them): an entry whose first attempt reached its targets is the same with any
-# value, so merge_results carries such entries of that configuration over (``carried_from``).
+# leaves them out (the engines before them): an entry whose edit ended in its first attempt (its targets reached, or
+# max_iters without a ladder) is the same with any value, so merge_results carries such entries of that configuration
+# over (``carried_from``).
 RETRY_ONLY_FIELDS = {"retry_metric": 0.0}
 
 
 def _first_attempt_finished(e: dict) -> bool:
     """Whether an entry's edit ended in its first attempt: no retry, no continuation, and no error."""
     return e.get("status") == "ok" and not e.get("hold_retries_at") and e.get("continued_at") is None \
-        and e.get("hold_retry_at") is None
+        and e.get("hold_retry_at") is None and isinstance(e.get("iterations"), int) \
+        and isinstance(e.get("max_iters"), int) and e["iterations"] <= e["max_iters"]
 
 
 def carry_digest(header: dict, method: str) -> str | None:
@@ -835,7 +837,8 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     One exception to the one-configuration rule: entries of a method whose configuration is that of the entries
     already taken with RETRY_ONLY_FIELDS at their leaving-out values (``carry_digest``; e.g. a run from before
     ``retry_metric`` existed) are taken where their edit finished in its first attempt, which those fields never
-    change, marked ``carried_from`` (their own digest); the others (retried edits) are left out, to be run."""
+    change, marked ``carried_from`` (their own digest); the others (retried, continued or failed edits) are left
+    out, to be run. An entry of the configuration itself that comes later replaces a carried one."""
     out = Path(out)
     target_path = out / "results.json"
     seen = {out.resolve()}
@@ -858,7 +861,7 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
     digests = {e["method"]: (config_digest_of(store.header, e["method"]), target_path)
                for e in entries.values() if "method" in e}
     recorded = {m: (defaults_digest_of(store.header, m), overrides_of(store.header, m)) for m in digests}
-    added: list[tuple[Path, str]] = []  # (source folder, file stem) of every entry taken
+    added: dict[str, tuple[Path, str]] = {}  # entry key -> (source folder, file stem) of every entry taken
     for src, folder in zip(srcs, folders):
         a, b = store.header, src.header
         if (a.get("suite") or {}).get("digest") != (b.get("suite") or {}).get("digest"):
@@ -896,6 +899,8 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
                 if key in entries or not _first_attempt_finished(e):
                     continue  # (a retried edit of the other configuration: not this one's)
                 e = {**e, "carried_from": config_digest_of(b, e["method"])}
+            if key in entries and entries[key].get("carried_from") and not e.get("carried_from"):
+                del entries[key]  # (a carried entry gives way to one run with the configuration itself)
             if key in entries:
                 same = {k: v for k, v in entries[key].items() if k != "run"} == \
                     {k: v for k, v in e.items() if k != "run"}
@@ -911,17 +916,17 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
                     runs.append(src.runs[r])
                 e["run"] = run_map[r]
             entries[key] = e
-            added.append((folder, _file_stem(e["task"], e["method"]) if "task" in e and "method" in e else None))
+            added[key] = (folder, _file_stem(e["task"], e["method"]) if "task" in e and "method" in e else None)
     # every check passed: write the files, then the results
     out.mkdir(parents=True, exist_ok=True)
-    for folder, stem in added:
+    for folder, stem in added.values():
         if stem is None:
             continue
         for sub in ("latents", "previews", "renders", "cache/emb"):
             for f in (folder / sub).glob(f"{stem}.*"):
                 if f.is_file():
                     _copy_atomic(f, out / sub / f.name)
-    for folder in {f for f, _ in added}:
+    for folder in {f for f, _ in added.values()}:
         for sub in _ASSET_DIRS:
             base = folder / sub
             if base.is_dir():
