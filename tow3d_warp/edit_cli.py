@@ -92,8 +92,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-semantic", action="store_true", help="turn the semantic preservation module off")
     p.add_argument("--max-iters", type=int, default=None,
                    help="iteration limit (default 200; with the far-field hold or metric on, a drag that has not "
-                        "reached its targets by then starts again without them for as many more; with both on, first "
-                        "with the hold alone)")
+                        "reached its targets by then starts again with less of them for as many more: the metric "
+                        "weakened (retry_metric), then the hold alone, then neither)")
     p.add_argument("--lr", type=float, default=None,
                    help="Adam learning rate the drag step starts at (default 2e-3; it rises up to lr_max = 8e-3 "
                         "when a drag would not finish in time, --set lr_boost=1 keeps it fixed)")
