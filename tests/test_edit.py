@@ -33,6 +33,20 @@ def _run(session, config):
     return list(session.run(config))
 
 
+def _top_drag(model, seed=3):
+    """A session of ``model``'s shape ``seed`` with its topmost vertex dragged 0.05 up."""
+    s = EditSession(model, seed=seed)
+    h, t = _top_handle(s)
+    s.set_drag(h[None], t[None])
+    return s
+
+
+def _top_drag_run(model, config):
+    """(session, states) of a run of ``_top_drag`` with ``config``."""
+    s = _top_drag(model)
+    return s, _run(s, config)
+
+
 # ----------------------------------------------------------------------------------------------- geometry helpers
 
 
@@ -691,10 +705,7 @@ def test_hold_retry_ladder_with_the_far_field_metric(chair):
         "with the far-field metric weakened, then without it", "without the far-field metric", ""]
 
     def run(config):
-        s = EditSession(chair, seed=3)
-        h, t = _top_handle(s)
-        s.set_drag(h[None], t[None])
-        return s, _run(s, config)
+        return _top_drag_run(chair, config)
 
     both, states = run(cfg)
     assert both._drag.setup["metric_filter"][1] is not None
@@ -738,10 +749,7 @@ def test_metric_growth_weakens_the_damping_at_slow_pace_checks(chair, monkeypatc
     cfg = config_for_method("structure-only", max_iters=4, **{**FAST, **METRIC, "hold_retry": False})
 
     def run(config):
-        s = EditSession(chair, seed=3)
-        h, t = _top_handle(s)
-        s.set_drag(h[None], t[None])
-        return s, _run(s, config)
+        return _top_drag_run(chair, config)
 
     fixed, fixed_states = run(cfg)
     grown, grown_states = run(cfg.replace(metric_growth=4.0))
@@ -751,10 +759,7 @@ def test_metric_growth_weakens_the_damping_at_slow_pace_checks(chair, monkeypatc
     assert fixed._drag.setup["metric_filter"][0] == pytest.approx(0.1)
     e_rel, filt = grown._drag.setup["metric_filter"]
     assert e_rel == pytest.approx(0.4)
-    first = EditSession(chair, seed=3)  # J at the drag's first shape, where the run took it
-    h, t = _top_handle(first)
-    first.set_drag(h[None], t[None])
-    J = first.far_jacobian(cfg).double()
+    J = _top_drag(chair).far_jacobian(cfg).double()  # J at the drag's first shape, where the run took it
     G = J.T @ J / J.shape[0]
     e = 0.4 * float(torch.linalg.eigvalsh(G).clamp_min(0).mean())
     lhs = filt.double() @ (G + e * torch.eye(G.shape[0], dtype=G.dtype))
@@ -779,10 +784,7 @@ def test_retry_continue_goes_on_from_where_the_attempt_stopped(chair):
         cfg.replace(retry_continue=1.5)
 
     def session():
-        s = EditSession(chair, seed=3)
-        h, t = _top_handle(s)
-        s.set_drag(h[None], t[None])
-        return s
+        return _top_drag(chair)
 
     s = session()
     states = _run(s, cfg.replace(retry_continue=3))
