@@ -225,9 +225,9 @@ class EditConfig:
             without them, for up to ``max_iters`` more iterations; with the metric on it first starts again with
             the metric weakened (``retry_metric``), with both on then with the hold alone, and then, if that too
             hits ``max_iters``, without either (``retry_configs``: twice ``max_iters`` in all with the hold alone,
-            three times with the metric alone, four times with both, and ``retry_continue`` more). They block or slow edits whose intended change is global (taller, longer legs), and these
-            finish without them. The first state of each retry has ``restarted`` set. False: the run stops at
-            ``max_iters``.
+            three times with the metric alone, four times with both, and ``retry_continue`` more). They block or
+            slow edits whose intended change is global (taller, longer legs), and these finish without them. The
+            first state of each retry has ``restarted`` set. False: the run stops at ``max_iters``.
         retry_continue: with ``hold_retry``, an attempt with the far-field terms that hits ``max_iters`` first goes
             on from where it stopped, without them, for up to this many iterations (twenty-fourth session; the
             first state of that continuation has ``continued`` set); only if that too falls short does the retry

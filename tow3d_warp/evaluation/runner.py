@@ -134,16 +134,19 @@ METHOD_ONLY_FIELDS = {"shove_balance": ("tow3d",),
                       "retry_continue": ("tow3d", "structure-only"), "retry_metric": ("tow3d", "structure-only"),
                       "metric_growth": ("tow3d", "structure-only")}
 # Fields that do nothing while every switch that reads them has its off value, left out of every digest then (so
-# adding an option that is off by default does not invalidate earlier entries): prefix -> ((switch, off value), ...).
-# The far-field metric reads the hold's points, radius and retry too.
+# adding an option that is off by default does not invalidate earlier entries): prefix -> ((switch, off value), ...),
+# or prefix -> a test of the configuration's dict that says when they do nothing. The far-field metric reads the
+# hold's points, radius and retry too; retry_metric's rung only runs with the metric on and retry_metric above it
+# (edit.retry_configs), and without it the digest is that of the engines before the field (twenty-sixth session).
 INERT_UNLESS = {"hold_": (("hold_weight", 0.0), ("far_metric", 0.0)), "far_metric": (("far_metric", 0.0),),
-                "retry_continue": (("retry_continue", 0),), "metric_growth": (("metric_growth", 1.0),)}
-# retry_metric's rung only runs with the metric on and retry_metric above it (edit.retry_configs): otherwise it is
-# inert, and out of the digest, which is then that of the engines before it (twenty-sixth session and earlier).
+                "retry_continue": (("retry_continue", 0),), "metric_growth": (("metric_growth", 1.0),),
+                "retry_metric": lambda full: not (0 < full.get("far_metric", 0) < full.get("retry_metric", 0))}
 
 
-def _retry_metric_inert(full: dict) -> bool:
-    return not (full.get("far_metric", 0) > 0 and full.get("retry_metric", 0) > full.get("far_metric", 0))
+def _inert(switches, full: dict) -> bool:
+    if callable(switches):
+        return switches(full)
+    return all(full.get(k) == off for k, off in switches)
 
 
 # Fields that only change what follows a first attempt that hits max_iters (edit.retry_configs), with the value that
@@ -160,26 +163,24 @@ def _first_attempt_finished(e: dict) -> bool:
         and isinstance(e.get("max_iters"), int) and e["iterations"] <= e["max_iters"]
 
 
-def carry_digest(header: dict, method: str) -> str | None:
-    """The digest of the configuration whose ``method`` entries are this header's wherever their first attempt
-    finished: the header's configuration with RETRY_ONLY_FIELDS at their leaving-out values; None where that is the
-    header's own digest (the fields are already inert) or the header's configuration is not this engine's."""
-    s = header.get("settings") or {}
-    if defaults_digest_of(header, method) != edit_defaults_digest(method):
+def carry_digest(method: str, defaults: str | None, overrides: dict, digest: str | None) -> str | None:
+    """For ``method`` entries of configuration ``digest`` (this engine's defaults when ``defaults`` is their digest,
+    with ``overrides``): the digest of the configuration whose entries are theirs wherever their edit ended in its
+    first attempt, the same with RETRY_ONLY_FIELDS at their leaving-out values; None where that is ``digest`` itself
+    (the fields are already inert) or the configuration is not this engine's."""
+    if digest is None or defaults != edit_defaults_digest(method):
         return None
     try:
-        d = edit_config_digest(method, {**(s.get("config") or {}), **RETRY_ONLY_FIELDS})
+        d = edit_config_digest(method, {**(overrides or {}), **RETRY_ONLY_FIELDS})
     except (TypeError, ValueError):
         return None
-    return None if d == config_digest_of(header, method) else d
+    return None if d == digest else d
 
 
 def _read_fields(full: dict, method: str) -> dict:
     """The fields of an EditConfig's dict that ``method`` reads: without the method switches, the fields of
     METHOD_ONLY_FIELDS that are not the method's and those INERT_UNLESS finds switched off."""
-    inert = [p for p, switches in INERT_UNLESS.items() if all(full.get(k) == off for k, off in switches)]
-    if _retry_metric_inert(full):
-        inert.append("retry_metric")
+    inert = [p for p, switches in INERT_UNLESS.items() if _inert(switches, full)]
     return {k: v for k, v in full.items() if k not in ("structure", "semantic", "method")
             and method in METHOD_ONLY_FIELDS.get(k, (method,)) and not any(k.startswith(p) for p in inert)}
 
@@ -880,9 +881,7 @@ def merge_results(out, sources, methods=None) -> tuple[ResultsStore, int]:
             if m not in digests:
                 digests[m] = (d, src.path)
                 recorded[m] = (defaults_digest_of(b, m), overrides_of(b, m))
-            elif d is not None and digests[m][0] is not None and d == carry_digest(
-                    {"settings": {"config": recorded[m][1], "edit_defaults": {m: recorded[m][0]},
-                                  "edit_config": {m: digests[m][0]}}}, m):
+            elif d is not None and d == carry_digest(m, *recorded[m], digests[m][0]):
                 carried.add(m)
             elif digests[m][0] != d or d is None:  # two configurations not known are not known to be one
                 raise EvalError(f"{src.path}: its {m} entries were computed with another EditConfig "
