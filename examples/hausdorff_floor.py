@@ -27,13 +27,6 @@ import torch
 NEAR = 0.2  # a Hausdorff point within this of a drag path counts as "near the drag"
 
 
-def _path_distance(p: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    ab = ends - starts
-    ap = p[:, None, :] - starts[None]
-    t = np.clip((ap * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[None], 0.0, 1.0)
-    return np.linalg.norm(ap - t[..., None] * ab[None], axis=-1).min(1)
-
-
 def _hausdorff_point(edited, original, n: int, seed: int):
     """(Hausdorff distance on n surface samples of each mesh, the sample that attains it)."""
     from scipy.spatial import cKDTree
@@ -61,6 +54,7 @@ def main(argv=None) -> int:
         return 2
     import trimesh
 
+    from tow3d_warp.edit import path_distance
     from tow3d_warp.evaluation.suite import load_suite
     from tow3d_warp.models import load_default
 
@@ -91,8 +85,8 @@ def main(argv=None) -> int:
         with torch.no_grad():
             edited = gen.mesh(lat["ws_geo"], lat["ws_tex"])
         hd, point = _hausdorff_point(edited, r["orig"], args.samples, seed=0)
-        where = float(_path_distance(point[None], np.asarray(t["handles"], float),
-                                     np.asarray(t["targets"], float))[0])
+        where = float(path_distance(torch.from_numpy(point[None]), torch.tensor(t["handles"], dtype=torch.float64),
+                                    torch.tensor(t["targets"], dtype=torch.float64))[0])
         r[method] = {"floor": floor, "hausdorff": e["mesh"]["hausdorff"], "hausdorff_here": hd,
                      "hausdorff_point_path_distance": where}
         print(f"{task:10s} {method:14s} floor {100 * floor:6.2f}  HD {100 * e['mesh']['hausdorff']:6.2f}  "
